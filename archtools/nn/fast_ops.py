@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from archtools.nn import kernels
+
 CHANNELS_LAST = torch.channels_last
 STRIP = 3
 """Widest kernel column strip oneDNN's depthwise weight-gradient kernel takes on CPU."""
@@ -129,6 +131,8 @@ def batch_norm_cat(
 def _dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
     """Weight gradient (C, 1, k, k) of a depthwise conv (stride s, pad p) on CPU."""
     c = x.shape[1]
+    if k > STRIP and x.dtype == torch.float32 and kernels.available():
+        return kernels.dw_weight_grad(g, x, k, s, p)
     conv_bw = torch.ops.aten.convolution_backward
     mask = [False, True, False]
     if k <= STRIP:

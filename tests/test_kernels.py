@@ -1,0 +1,71 @@
+"""The native depthwise weight-gradient kernel against aten's, on real compiled code."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from archtools.nn import kernels
+from archtools.nn.fast_ops import depthwise_conv
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason=kernels.load_error())
+
+CASES = [  # (channels, size, kernel, stride): tails of the 32-channel block, strides 1 and 2
+    (16, 9, 5, 1), (40, 8, 7, 2), (64, 4, 7, 1), (33, 11, 5, 2), (7, 5, 7, 1), (96, 16, 3, 1),
+]  # fmt: skip
+
+
+def _aten(g: torch.Tensor, x: torch.Tensor, k: int, s: int) -> torch.Tensor:
+    c, p = x.shape[1], k // 2
+    mask = [False, True, False]
+    w = x.new_empty(c, 1, k, k)
+    return torch.ops.aten.convolution_backward(
+        g, x, w, None, [s, s], [p, p], [1, 1], False, [0, 0], c, mask
+    )[1]
+
+
+@pytest.mark.parametrize(("c", "h", "k", "s"), CASES)
+def test_weight_grad_matches_aten(c: int, h: int, k: int, s: int) -> None:
+    gen = torch.Generator().manual_seed(c * 100 + h)
+    x = torch.randn(3, c, h, h + 1, generator=gen).contiguous(memory_format=torch.channels_last)
+    ho, wo = (h - 1) // s + 1, h // s + 1
+    g = torch.randn(3, c, ho, wo, generator=gen)
+    ref = _aten(g, x, k, s)
+    got = kernels.dw_weight_grad(g, x, k, s, k // 2)
+    assert got.shape == ref.shape
+    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_threads_split_rows_alike() -> None:
+    x = torch.randn(4, 40, 12, 12)
+    g = torch.randn(4, 40, 12, 12)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = kernels.dw_weight_grad(g, x, 5, 1, 2)
+        torch.set_num_threads(2)
+        two = kernels.dw_weight_grad(g, x, 5, 1, 2)
+    finally:
+        torch.set_num_threads(before)
+    torch.testing.assert_close(one, two, rtol=1e-5, atol=1e-5)
+
+
+def test_depthwise_conv_uses_it_and_matches_autograd() -> None:
+    x = torch.randn(2, 24, 10, 10, requires_grad=True)
+    w = torch.randn(24, 1, 7, 7, requires_grad=True)
+    gx, gw = torch.autograd.grad(depthwise_conv(x, w, 2).square().sum(), [x, w])
+    ref = torch.nn.functional.conv2d(x, w, None, 2, 3, 1, 24)
+    rx, rw = torch.autograd.grad(ref.square().sum(), [x, w])
+    torch.testing.assert_close(gw, rw, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(gx, rx, rtol=1e-4, atol=1e-4)
+
+
+def test_switched_off_by_environment() -> None:
+    code = "from archtools.nn import kernels; print(kernels.available())"
+    env = {"ARCHTOOLS_NATIVE": "0", "PATH": "/usr/bin:/bin"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
