@@ -71,10 +71,11 @@ def test_all_19_candidates_match_naive(layer: int) -> None:
     _buffers_close(naive, fast)  # running stats advanced once, identically
 
 
+@pytest.mark.parametrize("mode", ["none", "lean"])
 @pytest.mark.parametrize("gate", sorted(GATES))
 @pytest.mark.parametrize("layer", [1, 9])
-def test_every_gate_type(gate: str, layer: int) -> None:
-    naive, fast = _pair(layer, RESTRICTED, checkpoint="none")
+def test_every_gate_type(gate: str, layer: int, mode: str) -> None:
+    naive, fast = _pair(layer, RESTRICTED, checkpoint=mode)
     idx = [get_candidate(n).index for n in naive.names]
     mask = torch.zeros(19, dtype=torch.bool)
     mask[idx] = True
@@ -113,6 +114,49 @@ def test_checkpointing_gives_the_same_result() -> None:
     assert torch.equal(y0, y1)
     _close(g0, g1, rtol=1e-6, atol=1e-7)
     _buffers_close(plain, ckpt)  # the recomputation did not update the statistics again
+
+
+@pytest.mark.parametrize("layer", [0, 1, 9, 13])
+def test_lean_backward_float64_equals_naive(layer: int) -> None:
+    """All 19 candidates (both Ghost kernels, strides 1 and 2): the hand-written backward."""
+    naive, lean = _pair(layer, list(CANDIDATE_NAMES), checkpoint="lean")
+    naive.double()
+    lean.double()
+    x = torch.randn(3, LAYERS[layer].cin, 9, 8, dtype=torch.float64)
+    alpha = torch.rand(19, dtype=torch.float64) + 0.5
+    y0, g0 = _step(naive, x, alpha, lambda a: a * a)
+    y1, g1 = _step(lean, x, alpha, lambda a: a * a)
+    _close([y0, *g0], [y1, *g1], rtol=1e-10, atol=1e-11)
+    _buffers_close(naive, lean)  # running statistics advanced once, identically
+    tracked = {int(b) for k, b in lean.named_buffers() if k.endswith("num_batches_tracked")}
+    assert tracked == {1}
+
+
+def test_lean_recomputed_in_pieces_equals_naive() -> None:
+    """Chunks above ``checkpoint_mb`` are recomputed in pieces; statistics still advance once."""
+    names = ["k3_e1_g3", "k3_e3_g5", "k3_e6_g3", "k7_e3_g5", "k7_e1_g3", "skip"]
+    naive, lean = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0, split_mb=0.05)
+    naive.double()
+    lean.double()
+    x = torch.randn(2, 16, 10, 10, dtype=torch.float64)
+    cut = [len(lean._pieces(ch, x)) for ch in lean.chunks()]
+    assert max(cut) > 1  # the split really happened
+    alpha = torch.rand(len(names), dtype=torch.float64) + 0.5
+    y0, g0 = _step(naive, x, alpha, lambda a: a)
+    y1, g1 = _step(lean, x, alpha, lambda a: a)
+    _close([y0, *g0], [y1, *g1], rtol=1e-10, atol=1e-11)
+    _buffers_close(naive, lean)
+
+
+def test_lean_float32_with_native_kernel() -> None:
+    """float32 at a size where the native depthwise gradient runs (when a compiler is here)."""
+    naive, lean = _pair(0, RESTRICTED, checkpoint="lean")
+    x = torch.randn(2, 32, 16, 16)
+    alpha = torch.rand(len(RESTRICTED)) + 0.5
+    y0, g0 = _step(naive, x, alpha, lambda a: a)
+    y1, g1 = _step(lean, x, alpha, lambda a: a)
+    assert torch.allclose(y0, y1, rtol=1e-4, atol=1e-5)
+    _close(g0, g1, rtol=1e-3, atol=1e-4)
 
 
 def test_finer_recomputation_in_pieces_gives_the_same_result() -> None:
@@ -260,3 +304,17 @@ def test_supernet_impl_switch_per_gate(gate: str) -> None:
         assert float((u - v).norm()) <= 1e-4 * float(u.norm())
     with pytest.raises(ArchtoolsError, match="impl must be"):
         Supernet(9, allowed=RESTRICTED, impl="quick")
+
+
+def test_activations_option_reaches_the_layers() -> None:
+    from archtools.nn.supernet import Supernet
+    from archtools.search.config import build_search_config
+
+    sn = Supernet(9, allowed=RESTRICTED, activations="all")
+    assert {layer.checkpoint for layer in sn.net.layers} == {"all"}
+    assert {layer.checkpoint for layer in Supernet(9, allowed=RESTRICTED).net.layers} == {"lean"}
+    with pytest.raises(ArchtoolsError, match="activations must be one of"):
+        Supernet(9, allowed=RESTRICTED, activations="sometimes")
+    assert build_search_config({}, {"activations": "none"}).activations == "none"
+    with pytest.raises(ArchtoolsError, match="activations"):
+        build_search_config({}, {"activations": "sometimes"})

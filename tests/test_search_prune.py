@@ -32,8 +32,12 @@ PRUNE: dict[str, Any] = {
     "num_threads": 1, "progress": False, "candidates": ["k3_e1_g3", "k5_e3_g5", "skip"],
     "fusions": ["simple"], "steps": 10, "checkpoint_every": 3, "flops_unit": "budget",
     "lambda_start": 50.0, "lambda_end": 50.0, "lr_arch_start": 0.2, "lr_arch_end": 0.2,
-    "budget_fraction": 0.2, "prune_threshold": 0.3, "prune_patience": 2,
+    "budget_fraction": 0.1, "prune_threshold": 0.3, "prune_patience": 2,
 }  # fmt: skip
+"""At 32 x 32 and batch 2 the deep layers normalise two values per channel, so float32
+rounding moves this search's gates by up to ~20% (float32 against float64 gradients: 0.20 for
+the plain autograd layer, 0.13 for the lean one); a budget of 10% makes the pruning decisive
+whatever the summation order."""
 
 
 @pytest.fixture(scope="module")

@@ -16,15 +16,25 @@ candidates are taken in chunks of equal depthwise kernel K (at most 6 per layer:
    times the sum of their weights.
 
 The depthwise weight gradient on CPU goes through :func:`~archtools.nn.fast_ops.depthwise_conv`
-(oneDNN's fast depthwise kernel in column strips). A chunk whose activations are large is
-run under activation checkpointing (``checkpoint="all"``, the default; ``"auto"``: only when
-the chunk's expanded tensor at the layer's input size exceeds ``checkpoint_mb``; ``"none"``):
-only its input is kept and its forward is recomputed in the backward pass, so the layers do
-not hold their 19 candidates' intermediate tensors at once. A checkpointed chunk whose
-expanded tensor exceeds ``split_mb`` (default 4 MiB: the high-resolution early layers at
-128x128, batch 8) is run and recomputed in pieces of consecutive candidates (each piece still
-fused), which lowers the peak of the backward pass. A recomputation leaves the batch-norm
-running statistics alone, so they advance exactly once per step, as in the naive layer.
+(a native C kernel, :mod:`archtools.nn.kernels`, for K > 3; oneDNN's depthwise kernel for
+K = 3). What a training step keeps for its backward pass is set by ``checkpoint``:
+
+- ``"lean"`` (the default; CPU training steps): each chunk is one
+  :class:`~archtools.nn.fast_lean.LeanExpand` with a hand-written backward that keeps only
+  the raw outputs of its convolutions and recomputes each BN + SiLU from them (no
+  convolution or matrix product runs twice, no copy of the expansion is made). A chunk
+  whose expanded tensor exceeds ``checkpoint_mb`` (default 16 MiB: the 64x64 layers 0 and 1
+  at 128x128 input) is in addition recomputed in the backward pass, in pieces of at most
+  ``split_mb`` (default 4 MiB) of consecutive candidates, so that it holds one piece's
+  tensors at a time. On other devices (and for odd widths, which ``fpgnas-v1`` does not
+  have) ``"lean"`` trains as ``"all"``.
+- ``"all"``: every chunk under activation checkpointing of the autograd path (only its
+  input is kept; its forward is recomputed), in pieces as above; ``"auto"``: only chunks
+  above ``checkpoint_mb``; ``"none"``: plain autograd.
+
+A recomputation leaves the batch-norm running statistics alone, so they advance exactly
+once per step, as in the naive layer. Evaluation, and steps without gradients, take the
+autograd path (nothing is kept).
 
 Candidates can leave the computation (:meth:`FastMixedLayer.set_active`, driven by
 :class:`~archtools.nn.fast_prune.CandidatePruner`); the layer then computes the sum over the
@@ -55,6 +65,7 @@ from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.blocks import InvertedBottleneck, MixedLayer, Skip
+from archtools.nn.fast_lean import BNPart, LeanExpand, LeanSpec
 from archtools.nn.fast_ops import (
     CHANNELS_LAST,
     batch_norm_cat,
@@ -68,10 +79,10 @@ from archtools.nn.ops import GhostModule, SqueezeExcite
 from archtools.space.candidates import get_candidate
 from archtools.space.macro import LayerDef
 
-CheckpointMode = Literal["auto", "all", "none"]
-CHECKPOINT_MODES: tuple[str, ...] = ("auto", "all", "none")
+CheckpointMode = Literal["lean", "auto", "all", "none"]
+CHECKPOINT_MODES: tuple[str, ...] = ("lean", "auto", "all", "none")
 DEFAULT_CHECKPOINT_MB = 16.0
-DEFAULT_CHECKPOINT: CheckpointMode = "all"
+DEFAULT_CHECKPOINT: CheckpointMode = "lean"
 """``auto`` checkpoints a chunk whose expanded tensor (N x sum of mids x H x W floats at the
 layer input) exceeds this many MiB."""
 DEFAULT_SPLIT_MB: float | None = 4.0
@@ -206,10 +217,19 @@ def _chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, training: bool, update: boo
     exc = seg_linear(hid, red, [s.expand.weight for s in se])
     exc = torch.sigmoid(exc + torch.cat([_bias(s.expand) for s in se]))
     excited = d * exc[:, :, None, None]
-    # 4. Ghost projection: one GEMM per candidate on its segment, BN once, cheap per Kg
+    # 4. Ghost projection: one GEMM per candidate on its segment, then the shared tail
     g2 = [b.g2 for b in blocks]
     z2 = seg_linear(to_rows(excited), mids, [g.primary.weight for g in g2])
-    p2 = batch_norm_cat(from_rows(z2, n, ho, wo), [g.primary_bn for g in g2], training, update)
+    return _chunk_tail(ch, from_rows(z2, n, ho, wo), w, training, update)
+
+
+def _chunk_tail(ch: _Chunk, z2: Tensor, w: Tensor, training: bool, update: bool) -> Tensor:
+    """Ghost projection after its 1x1 (``z2``: N, m q, Ho, Wo): BN, cheap conv, weighted sum."""
+    blocks = ch.blocks
+    groups = ch.by_ghost_kernel()
+    n, _, ho, wo = z2.shape
+    g2 = [b.g2 for b in blocks]
+    p2 = batch_norm_cat(z2, [g.primary_bn for g in g2], training, update)
     q = g2[0].width
     p2_of = p2.split([q] * len(blocks), dim=1)
     c2_of: list[Tensor] = list(p2_of)  # replaced below, group by group
@@ -227,6 +247,68 @@ def _chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, training: bool, update: boo
         for t in (p2, torch.cat(c2_of, dim=1))
     ]
     return torch.cat([ysum[0], ysum[1][:, : g2[0].cout - q]], dim=1)
+
+
+def _lean_ok(ch: _Chunk) -> bool:
+    """Whether :class:`~archtools.nn.fast_lean.LeanExpand` covers the chunk (even widths)."""
+    return all(
+        b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width and b.mid == b.g1.cout
+        for b in ch.blocks
+    )
+
+
+def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, update: bool = True) -> Tensor:
+    """:func:`_chunk_forward` in training, through the lean hand-written backward."""
+    blocks = ch.blocks
+    widths = [b.g1.width for b in blocks]
+    gk = max(b.g1.kernel for b in blocks)
+    z1 = conv1x1(x, torch.cat([b.g1.primary.weight.flatten(1) for b in blocks]))
+
+    def cat(ts: list[Tensor]) -> Tensor:
+        return torch.cat(ts) if len(ts) > 1 else ts[0]
+
+    def pad(wt: Tensor) -> Tensor:
+        d = (gk - wt.shape[-1]) // 2
+        return F.pad(wt, [d, d, d, d]) if d else wt
+
+    bn1 = [b.g1.primary_bn for b in blocks]
+    bnc = [b.g1.cheap_bn for b in blocks]
+    bnd = [b.dw_bn for b in blocks]
+    params: list[Tensor] = [
+        cat([b.weight for b in bn1]), cat([b.bias for b in bn1]),
+        cat([pad(b.g1.cheap.weight) for b in blocks]),
+        cat([b.weight for b in bnc]), cat([b.bias for b in bnc]),
+        cat([b.dw.weight[:wi] for b, wi in zip(blocks, widths, strict=True)]),
+        cat([b.dw.weight[wi:] for b, wi in zip(blocks, widths, strict=True)]),
+        cat([b.weight[:wi] for b, wi in zip(bnd, widths, strict=True)]),
+        cat([b.bias[:wi] for b, wi in zip(bnd, widths, strict=True)]),
+        cat([b.weight[wi:] for b, wi in zip(bnd, widths, strict=True)]),
+        cat([b.bias[wi:] for b, wi in zip(bnd, widths, strict=True)]),
+    ]  # fmt: skip
+    for b in blocks:
+        se = b.se
+        params += [
+            se.reduce.weight.flatten(1), _bias(se.reduce), se.expand.weight.flatten(1),
+            _bias(se.expand), b.g2.primary.weight.flatten(1),
+        ]  # fmt: skip
+    spec = LeanSpec(
+        widths=tuple(widths),
+        reduced=tuple(b.se.reduce.out_channels for b in blocks),
+        q=blocks[0].g2.width,
+        kernel=_k(blocks[0].dw),
+        cheap_kernel=gk,
+        stride=int(blocks[0].dw.stride[0]),
+        eps=float(blocks[0].dw_bn.eps),
+        update=update,
+        groups=(
+            tuple(BNPart(b, 0, wi) for b, wi in zip(bn1, widths, strict=True)),
+            tuple(BNPart(b, 0, wi) for b, wi in zip(bnc, widths, strict=True)),
+            tuple(BNPart(b, 0, wi) for b, wi in zip(bnd, widths, strict=True)),
+            tuple(BNPart(b, wi, 2 * wi) for b, wi in zip(bnd, widths, strict=True)),
+        ),
+    )
+    z2 = cast(Tensor, LeanExpand.apply(spec, z1, *params))
+    return _chunk_tail(ch, z2, w, True, update)
 
 
 class FastMixedLayer(MixedLayer):
@@ -250,7 +332,7 @@ class FastMixedLayer(MixedLayer):
         self,
         layer: LayerDef,
         names: Sequence[str | int],
-        checkpoint: CheckpointMode = "all",
+        checkpoint: CheckpointMode = DEFAULT_CHECKPOINT,
         checkpoint_mb: float = DEFAULT_CHECKPOINT_MB,
         split_mb: float | None = DEFAULT_SPLIT_MB,
     ) -> None:
@@ -273,7 +355,7 @@ class FastMixedLayer(MixedLayer):
     def from_mixed(
         cls,
         mixed: MixedLayer,
-        checkpoint: CheckpointMode = "all",
+        checkpoint: CheckpointMode = DEFAULT_CHECKPOINT,
         checkpoint_mb: float = DEFAULT_CHECKPOINT_MB,
         split_mb: float | None = DEFAULT_SPLIT_MB,
     ) -> FastMixedLayer:
@@ -339,21 +421,36 @@ class FastMixedLayer(MixedLayer):
         ]
 
     def _run_chunk(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
+        if self.checkpoint == "lean":
+            if not (self.training and torch.is_grad_enabled()):
+                return _chunk_forward(ch, x, w, self.training, True)
+            cpu = x.device.type == "cpu" and x.shape[0] * x.shape[-2] * x.shape[-1] > 1
+            if not (cpu and _lean_ok(ch)):  # elsewhere "lean" trains as "all"
+                return self._run_pieces(ch, x, w)
+            if self._mib(ch.mid_total, x) <= self.checkpoint_mb:
+                return _lean_chunk_forward(ch, x, w)
+            return self._run_pieces(ch, x, w, lean=True)
         if not self._wants_checkpoint(ch, x):
             return _chunk_forward(ch, x, w, self.training, True)
+        return self._run_pieces(ch, x, w)
+
+    def _run_pieces(self, ch: _Chunk, x: Tensor, w: Tensor, lean: bool = False) -> Tensor:
         out: Tensor | None = None
         for local, piece in self._pieces(ch, x):
-            y = self._checkpointed(piece, x, w[local] if len(local) < len(ch.blocks) else w)
+            wp = w[local] if len(local) < len(ch.blocks) else w
+            y = self._checkpointed(piece, x, wp, lean)
             out = y if out is None else out + y
         assert out is not None
         return out
 
-    def _checkpointed(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
+    def _checkpointed(self, ch: _Chunk, x: Tensor, w: Tensor, lean: bool = False) -> Tensor:
         training = self.training
         calls = [0]
 
         def run(xx: Tensor, ww: Tensor) -> Tensor:
             calls[0] += 1  # the first call is the forward; later ones recompute it
+            if lean:
+                return _lean_chunk_forward(ch, xx, ww, calls[0] == 1)
             return _chunk_forward(ch, xx, ww, training, calls[0] == 1)
 
         out = torch_checkpoint(run, x, w, use_reentrant=False, preserve_rng_state=False)
@@ -393,7 +490,7 @@ class FastMixedLayer(MixedLayer):
 
 def to_fast(
     net: nn.Module,
-    checkpoint: CheckpointMode = "all",
+    checkpoint: CheckpointMode = DEFAULT_CHECKPOINT,
     checkpoint_mb: float = DEFAULT_CHECKPOINT_MB,
     split_mb: float | None = DEFAULT_SPLIT_MB,
 ) -> nn.Module:

@@ -34,13 +34,14 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from archtools.errors import ArchtoolsError
-from archtools.nn.fast import to_fast
+from archtools.nn.fast import CHECKPOINT_MODES, DEFAULT_CHECKPOINT, CheckpointMode, to_fast
 from archtools.nn.fast_prune import apply_live
 from archtools.nn.fusion import FusionChoice
 from archtools.nn.network import Network
@@ -83,6 +84,8 @@ class Supernet(nn.Module):
         alpha_init: initial value of every architecture parameter.
         impl: ``fast`` (default: :mod:`archtools.nn.fast`, the same function fused) or
             ``naive`` (every candidate run on its own).
+        activations: what the fast layers keep for the backward pass (``lean``, the
+            default, ``all``, ``auto`` or ``none``: :mod:`archtools.nn.fast`).
 
     Attributes:
         space: the (restricted) search space held.
@@ -114,6 +117,7 @@ class Supernet(nn.Module):
         fusions: Iterable[str | int] | None = None,
         alpha_init: float = ALPHA_INIT,
         impl: str = "fast",
+        activations: str = DEFAULT_CHECKPOINT,
     ) -> None:
         super().__init__()
         self.space = _space(allowed, fusions)
@@ -127,7 +131,10 @@ class Supernet(nn.Module):
             raise ArchtoolsError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
         self.impl = impl
         if impl == "fast":  # same parameters and state_dict; fused forward (archtools.nn.fast)
-            to_fast(self.net)
+            if activations not in CHECKPOINT_MODES:
+                modes = ", ".join(CHECKPOINT_MODES)
+                raise ArchtoolsError(f"activations must be one of {modes}, got {activations!r}")
+            to_fast(self.net, checkpoint=cast(CheckpointMode, activations))
         if len(self.space.fusions) < NUM_FUSIONS:  # hold only the allowed fusions
             self.net.fusion = FusionChoice([FUSION_NAMES[f] for f in self.space.fusions])
         mask = torch.tensor(

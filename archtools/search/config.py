@@ -167,6 +167,11 @@ class SearchConfig(RunConfig):
     impl: Literal["fast", "naive"] = Field(
         "fast", description="supernet layers: fast (fused, archtools.nn.fast) or naive"
     )
+    activations: Literal["lean", "all", "auto", "none"] = Field(
+        "lean",
+        description="what the fast layers keep for the backward pass: lean (hand-written "
+        "backward, conv outputs only), all (recompute every chunk), auto, none",
+    )
     prune: bool = Field(
         True, description="candidates closed for prune_patience steps leave the computation"
     )

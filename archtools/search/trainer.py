@@ -169,7 +169,12 @@ class Search:
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
         self.supernet = Supernet(
-            cfg.keypoints, cfg.space(), gate=cfg.gate, alpha_init=cfg.alpha_init, impl=cfg.impl
+            cfg.keypoints,
+            cfg.space(),
+            gate=cfg.gate,
+            alpha_init=cfg.alpha_init,
+            impl=cfg.impl,
+            activations=cfg.activations,
         ).to(rt.device)
         if cfg.compile:  # each fast layer compiled on its own (recompiled when pruned)
             for layer in self.supernet.net.layers:

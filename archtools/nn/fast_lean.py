@@ -1,0 +1,322 @@
+"""The lean training path of the fast layer: a hand-written backward that keeps conv outputs only.
+
+Under autograd, one inverted-bottleneck candidate keeps about five tensors of its expansion
+width for the backward pass (each BN's input, each SiLU's input, each conv's input, the
+Squeeze-Excite product), and the fused layer adds concatenation copies and gradient
+accumulations on top. :class:`LeanExpand` computes the expansion part of a chunk (candidates
+sharing the depthwise kernel K; see :mod:`archtools.nn.fast`) as ONE autograd function:
+
+    z1 (the Ghost-expansion 1x1 output) -> BN + SiLU = prim -> cheap depthwise -> c1
+    -> BN + SiLU = cheap;  main depthwise KxK of prim and of cheap -> d_p, d_c
+    -> BN + SiLU -> Squeeze-Excite -> Ghost-projection 1x1 -> z2
+
+and saves only the raw outputs of its convolutions (``z1``, ``c1``, ``d_p``, ``d_c``), the
+per-channel batch statistics and the (small) pooled vectors. Its backward recomputes each
+BN + SiLU from the saved raw tensor (elementwise passes; no convolution or matrix product is
+run twice) and applies the aten backward kernels directly (``native_batch_norm_backward``,
+``silu_backward``, ``convolution_backward``). No concatenation of the expansion is ever
+made: the main depthwise conv runs on the primary half and on the cheap half of every
+candidate's expansion separately (a depthwise conv is per channel), and the Ghost cheap
+convs of kernel 3 run as kernel 5 with zero-padded weights, so each stage is one op.
+
+The function is exact: the same arithmetic as the naive blocks up to float summation order
+(float64 tests agree with the naive layer to ~1e-12). BN running statistics are updated once
+per forward, as each module's own forward would. It is used for CPU training steps with
+gradients when every candidate's expansion and output width are even (true throughout
+``fpgnas-v1``); anything else takes the autograd path of :mod:`archtools.nn.fast`.
+
+Example:
+    >>> import torch
+    >>> from archtools.nn.blocks import MixedLayer
+    >>> from archtools.space import LAYERS
+    >>> naive = MixedLayer(LAYERS[2], ["k5_e3_g3", "k5_e6_g5"]).double().train()
+    >>> x = torch.randn(4, 24, 8, 8, dtype=torch.float64, requires_grad=True)
+    >>> from archtools.nn.fast import FastMixedLayer
+    >>> lean = FastMixedLayer.from_mixed(naive, checkpoint="lean")
+    >>> w = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    >>> ga = torch.autograd.grad(lean(x, w).square().sum(), x)[0]
+    >>> gb = torch.autograd.grad(naive(x, w).square().sum(), x)[0]
+    >>> bool(torch.allclose(ga, gb, atol=1e-9))
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, cast
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from archtools.nn.fast_ops import CHANNELS_LAST, _dw_weight_grad, from_rows, seg_linear, to_rows
+
+_aten = torch.ops.aten
+
+
+@dataclass(frozen=True)
+class BNPart:
+    """Channels ``lo:hi`` of a ``BatchNorm2d`` that a concatenated group holds, in order."""
+
+    bn: nn.BatchNorm2d
+    lo: int
+    hi: int
+
+
+@dataclass(frozen=True)
+class LeanSpec:
+    """Static description of one lean chunk call (shapes, kernels, BN bookkeeping).
+
+    Attributes:
+        widths: Ghost-primary width ``w_i`` of each candidate (its expansion is ``2 w_i``).
+        reduced: Squeeze-Excite bottleneck width of each candidate.
+        q: Ghost-primary width of the projection (its output is ``2 q``).
+        kernel: main depthwise kernel K.
+        cheap_kernel: kernel of the (padded) Ghost cheap conv.
+        stride: stride of the main depthwise conv.
+        eps: batch-norm epsilon.
+        update: advance the BN running statistics (False for a recomputation).
+        groups: BN parts of the four normalised tensors (``z1``, ``c1``, ``d_p``, ``d_c``).
+    """
+
+    widths: tuple[int, ...]
+    reduced: tuple[int, ...]
+    q: int
+    kernel: int
+    cheap_kernel: int
+    stride: int
+    eps: float
+    update: bool
+    groups: tuple[tuple[BNPart, ...], ...]
+
+
+def _pre(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
+    """``BN(rows)`` from given batch statistics: one elementwise pass (the backward's recompute)."""
+    scale = gamma * invstd
+    return torch.addcmul(beta - mean * scale, rows, scale)
+
+
+def _bn_act(
+    rows: Tensor,
+    gamma: Tensor,
+    beta: Tensor,
+    parts: Sequence[BNPart],
+    eps: float,
+    update: bool = True,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``silu(BN(rows))`` with batch statistics; advances the parts' running statistics.
+
+    aten's batch-norm kernel updates concatenated copies of the running statistics exactly as
+    each module's forward would; the copies are written back to the modules' channels.
+
+    Returns:
+        (activation, batch mean, batch inverse standard deviation).
+    """
+    first = parts[0].bn
+    tracked = first.num_batches_tracked
+    momentum = (
+        first.momentum
+        if first.momentum is not None
+        else 1.0 / (float(tracked) + 1.0 if tracked is not None else 1.0)
+    )
+    have = all(p.bn.running_mean is not None and p.bn.running_var is not None for p in parts)
+    rm = rv = None
+    if have and update:
+        rm = torch.cat([cast(Tensor, p.bn.running_mean)[p.lo : p.hi] for p in parts])
+        rv = torch.cat([cast(Tensor, p.bn.running_var)[p.lo : p.hi] for p in parts])
+    pre, mean, invstd = _aten.native_batch_norm(rows, gamma, beta, rm, rv, True, momentum, eps)
+    if rm is not None and rv is not None:
+        off = 0
+        for p in parts:
+            k = p.hi - p.lo
+            cast(Tensor, p.bn.running_mean)[p.lo : p.hi].copy_(rm[off : off + k])
+            cast(Tensor, p.bn.running_var)[p.lo : p.hi].copy_(rv[off : off + k])
+            off += k
+    return F.silu(pre, inplace=True), mean, invstd
+
+
+def _dw(x4: Tensor, w: Tensor, stride: int) -> Tensor:
+    out = F.conv2d(x4, w, None, stride, w.shape[-1] // 2, 1, x4.shape[1])
+    return out.contiguous(memory_format=CHANNELS_LAST)
+
+
+def _dw_back(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> tuple[Tensor, Tensor]:
+    """(input gradient, weight gradient) of a depthwise conv, pad K // 2."""
+    k, c = w.shape[-1], x4.shape[1]
+    p = k // 2
+    gx = _aten.convolution_backward(
+        g4, x4, w, None, [stride] * 2, [p, p], [1, 1], False, [0, 0], c, [True, False, False]
+    )[0]
+    gw = _dw_weight_grad(g4, x4, k, stride, p)
+    return gx.contiguous(memory_format=CHANNELS_LAST), gw
+
+
+def _bn_act_back(
+    ga: Tensor, pre: Tensor, rows: Tensor, gamma: Tensor, mean: Tensor, invstd: Tensor, eps: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Gradients (input, gamma, beta) of ``silu(BN(rows))`` given ``pre = BN(rows)``."""
+    gy = _aten.silu_backward(ga, pre)
+    gz, gg, gb = _aten.native_batch_norm_backward(
+        gy, rows, gamma, None, None, mean, invstd, True, eps, [True, True, True]
+    )
+    return gz, gg, gb
+
+
+class _SE:
+    """Squeeze-Excite of the candidates from the pooled halves (small tensors, autograd)."""
+
+    def __init__(self, widths: Sequence[int], device: torch.device) -> None:
+        idx_p: list[int] = []
+        idx_c: list[int] = []
+        cat_order: list[int] = []  # candidate layout -> position in cat([p, c])
+        total = sum(widths)
+        off = moff = 0
+        for w in widths:
+            idx_p += range(moff, moff + w)
+            idx_c += range(moff + w, moff + 2 * w)
+            cat_order += [*range(off, off + w), *range(total + off, total + off + w)]
+            off, moff = off + w, moff + 2 * w
+        self.mids = [2 * w for w in widths]
+        self.idx_p = torch.tensor(idx_p, device=device)
+        self.idx_c = torch.tensor(idx_c, device=device)
+        self.cat_order = torch.tensor(cat_order, device=device)
+
+    def __call__(
+        self, pp: Tensor, pc: Tensor, params: Sequence[Tensor], reduced: Sequence[int]
+    ) -> tuple[Tensor, Tensor]:
+        m = len(self.mids)
+        wr, br, we, be = (list(params[j::4]) for j in range(4))
+        pooled = torch.cat([pp, pc], dim=1).index_select(1, self.cat_order)
+        hid = F.silu(seg_linear(pooled, self.mids, wr[:m]) + torch.cat(br[:m]))
+        exc = torch.sigmoid(seg_linear(hid, list(reduced), we[:m]) + torch.cat(be[:m]))
+        return exc.index_select(1, self.idx_p), exc.index_select(1, self.idx_c)
+
+
+class LeanExpand(torch.autograd.Function):
+    """``z1 -> z2`` of a chunk with the lean backward (see the module docstring).
+
+    Inputs: ``spec``; ``z1`` (N, P, H, W) channels-last; the BN parameters and conv weights
+    ``g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc``; then per candidate the SE tensors
+    ``reduce.weight (r, 2w), reduce.bias, expand.weight (2w, r), expand.bias`` and the
+    projection weight ``(q, 2w)``. Output: ``z2`` (N, m q, Ho, Wo) channels-last.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, spec: LeanSpec, z1: Tensor, *params: Tensor) -> Tensor:
+        g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
+        per = params[11:]
+        se_params = [t for i in range(len(spec.widths)) for t in per[5 * i : 5 * i + 4]]
+        w2 = per[4::5]
+        n, big_p, h, w = z1.shape
+        s, eps = spec.stride, spec.eps
+        z1r = to_rows(z1.contiguous(memory_format=CHANNELS_LAST))
+        groups = spec.groups
+        prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps, spec.update)
+        prim4 = from_rows(prim, n, h, w)
+        c1 = _dw(prim4, wc, 1)
+        c1r = to_rows(c1)
+        cheap, mc, ic = _bn_act(c1r, gc, bc, groups[1], eps, spec.update)
+        dp = _dw(prim4, wdp, s)
+        dc = _dw(from_rows(cheap, n, h, w), wdc, s)
+        del prim, prim4, cheap
+        ho, wo = dp.shape[-2:]
+        dpr, dcr = to_rows(dp), to_rows(dc)
+        ap, mdp, idp = _bn_act(dpr, gdp, bdp, groups[2], eps, spec.update)
+        ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps, spec.update)
+        ap, ac = ap.view(n, ho * wo, big_p), ac.view(n, ho * wo, big_p)
+        pp, pc = ap.mean(1), ac.mean(1)
+        se = _SE(spec.widths, z1.device)
+        ep, ec = se(pp, pc, se_params, spec.reduced)
+        exp_rows = ap.mul_(ep[:, None, :]).view(-1, big_p)
+        exc_rows = ac.mul_(ec[:, None, :]).view(-1, big_p)
+        blocks, off = [], 0
+        for wi, w2i in zip(spec.widths, w2, strict=True):
+            seg = slice(off, off + wi)
+            b = torch.mm(exp_rows[:, seg], w2i[:, :wi].t())
+            blocks.append(b.addmm_(exc_rows[:, seg], w2i[:, wi:].t()))
+            off += wi
+        z2 = torch.cat(blocks, dim=1)
+        for bn in {id(p.bn): p.bn for g in spec.groups for p in g}.values():
+            if spec.update and bn.num_batches_tracked is not None:
+                bn.num_batches_tracked.add_(1)
+        ctx.spec, ctx.shape, ctx.se = spec, (n, big_p, h, w, ho, wo), se
+        ctx.save_for_backward(
+            z1r, c1r, dpr, dcr, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, *params
+        )  # fmt: skip
+        return from_rows(z2, n, ho, wo)
+
+    @staticmethod
+    def backward(ctx: Any, gz2: Tensor) -> tuple[Tensor | None, ...]:
+        spec: LeanSpec = ctx.spec
+        n, big_p, h, w, ho, wo = ctx.shape
+        saved = ctx.saved_tensors
+        z1r, c1r, dpr, dcr, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc = saved[:14]
+        params = saved[14:]
+        g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
+        per = params[11:]
+        m, eps, s, hw = len(spec.widths), spec.eps, spec.stride, ho * wo
+        se_params = [t for i in range(m) for t in per[5 * i : 5 * i + 4]]
+        w2 = per[4::5]
+        gz2r = to_rows(gz2.contiguous(memory_format=CHANNELS_LAST))
+        # Squeeze-Excite recomputed with autograd on the pooled vectors (small tensors)
+        with torch.enable_grad():
+            ppg, pcg = pp.detach().requires_grad_(), pc.detach().requires_grad_()
+            sep = [t.detach().requires_grad_() for t in se_params]
+            ep, ec = ctx.se(ppg, pcg, sep, spec.reduced)
+        # projection: weight gradients and the gradient of the excited halves
+        pre_p = _pre(dpr, gdp, bdp, mdp, idp)
+        pre_c = _pre(dcr, gdc, bdc, mdc, idc)
+        ap, ac = F.silu(pre_p).view(n, hw, big_p), F.silu(pre_c).view(n, hw, big_p)
+        ep_d, ec_d = ep.detach(), ec.detach()
+        exp_rows = (ap * ep_d[:, None, :]).view(-1, big_p)
+        exc_rows = (ac * ec_d[:, None, :]).view(-1, big_p)
+        g_w2: list[Tensor] = []
+        gp_blocks: list[Tensor] = []
+        gc_blocks: list[Tensor] = []
+        off = 0
+        for i, (wi, w2i) in enumerate(zip(spec.widths, w2, strict=True)):
+            seg = slice(off, off + wi)
+            gi = gz2r[:, i * spec.q : (i + 1) * spec.q]
+            g_w2.append(torch.cat([gi.t() @ exp_rows[:, seg], gi.t() @ exc_rows[:, seg]], dim=1))
+            gp_blocks.append(gi @ w2i[:, :wi])
+            gc_blocks.append(gi @ w2i[:, wi:])
+            off += wi
+        del exp_rows, exc_rows
+        g_exp = torch.cat(gp_blocks, dim=1).view(n, hw, big_p)
+        g_exc = torch.cat(gc_blocks, dim=1).view(n, hw, big_p)
+        del gp_blocks, gc_blocks
+        g_ep, g_ec = (g_exp * ap).sum(1), (g_exc * ac).sum(1)
+        del ap, ac
+        grads = torch.autograd.grad([ep, ec], [ppg, pcg, *sep], [g_ep, g_ec])
+        g_pp, g_pc, g_se = grads[0], grads[1], grads[2:]
+        g_ap = g_exp.mul_(ep_d[:, None, :]).add_(g_pp[:, None, :] / hw).view(-1, big_p)
+        g_ac = g_exc.mul_(ec_d[:, None, :]).add_(g_pc[:, None, :] / hw).view(-1, big_p)
+        g_dp, g_gdp, g_bdp = _bn_act_back(g_ap, pre_p, dpr, gdp, mdp, idp, eps)
+        del g_ap, pre_p
+        g_dc, g_gdc, g_bdc = _bn_act_back(g_ac, pre_c, dcr, gdc, mdc, idc, eps)
+        del g_ac, pre_c
+        # main depthwise conv of both halves
+        pre_1 = _pre(z1r, g1, b1, m1, i1)
+        prim4 = from_rows(F.silu(pre_1), n, h, w)
+        g_prim, g_wdp = _dw_back(from_rows(g_dp, n, ho, wo), prim4, wdp, s)
+        del g_dp
+        pre_ch = _pre(c1r, gc, bc, mc, ic)
+        cheap4 = from_rows(F.silu(pre_ch), n, h, w)
+        g_cheap, g_wdc = _dw_back(from_rows(g_dc, n, ho, wo), cheap4, wdc, s)
+        del g_dc, cheap4
+        # Ghost cheap conv
+        g_c1, g_gc, g_bc = _bn_act_back(to_rows(g_cheap), pre_ch, c1r, gc, mc, ic, eps)
+        del g_cheap, pre_ch
+        g_prim2, g_wc = _dw_back(from_rows(g_c1, n, h, w), prim4, wc, 1)
+        del g_c1, prim4
+        g_prim_rows = to_rows(g_prim).add_(to_rows(g_prim2))
+        del g_prim2
+        g_z1, g_g1, g_b1 = _bn_act_back(g_prim_rows, pre_1, z1r, g1, m1, i1, eps)
+        per_grads: list[Tensor] = []
+        for i in range(m):
+            per_grads += [*g_se[4 * i : 4 * i + 4], g_w2[i]]
+        return (
+            None, from_rows(g_z1, n, h, w),
+            g_g1, g_b1, g_wc, g_gc, g_bc, g_wdp, g_wdc, g_gdp, g_bdp, g_gdc, g_bdc, *per_grads,
+        )  # fmt: skip
