@@ -142,11 +142,19 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
                     grads[f"alpha.{i}"] = a.grad.detach().float().cpu()
             torch.save({"out": out.detach().float().cpu(), "grads": grads}, args["dump"])
     timed, timed_cpu = walls[args["warmup"] :], cpus[args["warmup"] :]
+    peak = _rss_mib()  # before the untimed profile steps below
+    extra: dict[str, Any] = {}
+    if args.get("profile") and not cuda:  # untimed steps: live-tensor peak, op classes
+        from archtools.bench.stepprofile import live_peak_bytes, op_breakdown
+        from archtools.nn.kernels import native_seconds
+
+        extra["live_peak_mib"] = live_peak_bytes(step) / 2**20
+        extra["breakdown"] = op_breakdown(step, native_seconds)
     res = {
         "kind": kind, "device": device, "step_s": statistics.median(timed),
         "step_cpu_s": statistics.median(timed_cpu), "steps_s": timed,
-        "base_mib": base, "peak_mib": _rss_mib(), "peak_net_mib": _rss_mib() - base,
-        "params_m": sum(p.numel() for p in params) / 1e6,
+        "base_mib": base, "peak_mib": peak, "peak_net_mib": peak - base,
+        "params_m": sum(p.numel() for p in params) / 1e6, **extra,
     }  # fmt: skip
     if cuda:
         res["cuda_peak_mib"] = torch.cuda.max_memory_allocated() / 2**20
@@ -229,7 +237,7 @@ def run_supernet_bench(
     warmup: int = 1,
     threads: int | None = None,
     device: str = "cpu",
-    checkpoint: str = "all",
+    checkpoint: str = "lean",
     retain_memory: bool = True,
 ) -> dict[str, Any]:
     """Run naive, fast, pruned and survivors-only children; return the figures."""
@@ -248,8 +256,9 @@ def run_supernet_bench(
     rows: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for kind in KINDS:
-            dump = str(Path(tmp) / f"{kind}.pt") if kind in ("naive", "fast") else None
-            rows[kind] = _run_child({**common, "kind": kind, "dump": dump})
+            main = kind in ("naive", "fast")
+            dump = str(Path(tmp) / f"{kind}.pt") if main else None
+            rows[kind] = _run_child({**common, "kind": kind, "dump": dump, "profile": main})
         ref = str(Path(tmp) / "naive-cl.pt")
         _run_child({**common, "kind": "naive", "dump": ref, "channels_last": True,
                     "warmup": 0, "steps": 1})  # fmt: skip
@@ -280,6 +289,46 @@ def run_supernet_bench(
         "survivors_step_s": sv,
         "pruned_ratio": rows["pruned"]["step_s"] / sv,
     }  # fmt: skip
+
+
+_CLASS_LABELS = {
+    "conv_gemm": "convolutions + matrix products (aten)",
+    "native": "native depthwise weight gradient",
+    "elementwise": "batch norm, SiLU, other elementwise + reductions",
+    "copies": "copies (cat, copy_, fill, index)",
+    "other_ops": "other aten ops",
+    "other": "outside aten ops (Python, autograd, threads)",
+}
+
+
+def _breakdown_lines(res: dict[str, Any]) -> list[str]:
+    """The profiled step of naive and fast by op class, and the live-tensor peaks."""
+    rows = {r["kind"]: r for r in res["rows"] if "breakdown" in r}
+    if not {"naive", "fast"} <= set(rows):
+        return []
+    nb, fb = rows["naive"]["breakdown"], rows["fast"]["breakdown"]
+    out = [
+        "One more, untimed step of each under `torch.profiler` (self time per op class; the "
+        "profiler slows the step) and under a tensor tracker (peak of bytes held in tensors "
+        "made during the step, without malloc's retained and fragmented memory):",
+        "",
+        "| op class | naive s | fast s |",
+        "|---|---|---|",
+    ]
+    for k, label in _CLASS_LABELS.items():
+        out.append(f"| {label} | {nb.get(k, 0.0):.3f} | {fb.get(k, 0.0):.3f} |")
+    out.append(f"| **profiled step (wall)** | {nb['wall']:.3f} | {fb['wall']:.3f} |")
+    nl, fl = rows["naive"].get("live_peak_mib"), rows["fast"].get("live_peak_mib")
+    kernels = fb["conv_gemm"] + fb["native"]
+    out += [
+        "",
+        f"- live-tensor peak: naive {nl:.0f} MiB, fast {fl:.0f} MiB: ratio **{fl / nl:.3f}**",
+        f"- the fast step's convolution and matrix-product kernels alone take {kernels:.2f} s "
+        f"(profiled), {kernels / res['naive_step_s'] * 100:.0f}% of the naive step; "
+        f"3x the naive step leaves {res['naive_step_s'] / 3:.2f} s for everything",
+        "",
+    ]
+    return out
 
 
 def write_supernet_report(res: dict[str, Any], path: str | Path, notes: str = "") -> None:
@@ -331,6 +380,7 @@ def write_supernet_report(res: dict[str, Any], path: str | Path, notes: str = ""
             f"step; copy bandwidth {res['copy_gb_per_s']:.1f} GB/s",
             "",
         ]
+    lines += _breakdown_lines(res)
     if notes:
         lines += [notes, ""]
     atomic_write_text(path, "\n".join(lines))

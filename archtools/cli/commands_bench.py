@@ -120,16 +120,20 @@ def bench_supernet(
     warmup: int = typer.Option(1, "--warmup", help="Untimed steps first."),
     threads: int | None = typer.Option(None, "--threads", help="torch threads (default: CPUs)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP on CUDA)."),
-    checkpoint: str = typer.Option("all", "--checkpoint", help="Fast layers: all, auto, none."),
+    checkpoint: str = typer.Option(
+        "lean", "--checkpoint", help="Fast layers: lean (default), all, auto, none."
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Naive vs fast supernet training step: time, peak memory, same result; after pruning."""
     from archtools.bench.supernet import run_supernet_bench, write_supernet_report
     from archtools.errors import ArchtoolsError
+    from archtools.nn.fast import CHECKPOINT_MODES
     from archtools.space.macro import parse_resolution
 
-    if checkpoint not in ("all", "auto", "none"):
-        raise ArchtoolsError(f"--checkpoint must be all, auto or none, got {checkpoint!r}")
+    if checkpoint not in CHECKPOINT_MODES:
+        modes = ", ".join(CHECKPOINT_MODES)
+        raise ArchtoolsError(f"--checkpoint must be one of {modes}, got {checkpoint!r}")
     if device.startswith("cuda"):
         import torch
 

@@ -42,6 +42,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -107,6 +108,7 @@ _lib: ctypes.CDLL | None = None
 _tried = False
 _error = ""
 _pool: ThreadPoolExecutor | None = None
+_seconds = [0.0]
 
 
 def _cpu_flags() -> str:
@@ -174,6 +176,11 @@ def load_error() -> str:
     return _error
 
 
+def native_seconds() -> float:
+    """Wall seconds spent in :func:`dw_weight_grad` so far in this process (for profiles)."""
+    return _seconds[0]
+
+
 def _threads() -> ThreadPoolExecutor:
     global _pool
     n = max(1, torch.get_num_threads())
@@ -200,6 +207,7 @@ def dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
     """
     if not available() or _lib is None:
         raise RuntimeError(f"native kernels not available: {_error or 'disabled'}")
+    t0 = time.perf_counter()
     n, c, h, w = x.shape
     ho, wo = g.shape[-2:]
     xc = x.permute(0, 2, 3, 1).contiguous()  # a view's storage when x is channels-last
@@ -221,4 +229,6 @@ def dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
     acc = accs[0]
     for a in accs[1:]:
         acc += a
-    return acc.t().reshape(c, 1, k, k).contiguous()
+    out = acc.t().reshape(c, 1, k, k).contiguous()
+    _seconds[0] += time.perf_counter() - t0
+    return out

@@ -1,0 +1,35 @@
+"""`archtools bench supernet` end to end at a small size: real children, real report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+@pytest.mark.slow
+def test_bench_supernet_small(tmp_path: Path) -> None:
+    out = tmp_path / "bench-supernet.md"
+    cmd = [
+        sys.executable, "-m", "archtools", "bench", "supernet", "--resolution", "64x64",
+        "--batch-size", "2", "--steps", "1", "--warmup", "0", "--threads", "1",
+        "--format", "json", "--out", str(out),
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res["same_result"] is True
+    assert res["speedup"] == pytest.approx(res["naive_step_s"] / res["fast_step_s"])
+    kinds = {r["kind"]: r for r in res["rows"]}
+    assert set(kinds) == {"naive", "fast", "pruned", "survivors", "survivors-naive"}
+    for kind in ("naive", "fast"):  # the untimed profile step of each
+        parts = kinds[kind]["breakdown"]
+        assert parts["conv_gemm"] > 0 and parts["wall"] > 0
+        assert kinds[kind]["live_peak_mib"] > 0
+    # the lean fast step holds fewer bytes in tensors than the naive one
+    assert kinds["fast"]["live_peak_mib"] < kinds["naive"]["live_peak_mib"]
+    text = out.read_text()
+    assert "speedup" in text and "live-tensor peak" in text and "| naive |" in text
