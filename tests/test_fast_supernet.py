@@ -318,3 +318,18 @@ def test_activations_option_reaches_the_layers() -> None:
     assert build_search_config({}, {"activations": "none"}).activations == "none"
     with pytest.raises(ArchtoolsError, match="activations"):
         build_search_config({}, {"activations": "sometimes"})
+
+
+def test_lean_float32_mixed_cheap_kernels() -> None:
+    """A chunk whose candidates mix Ghost cheap kernels 3 and 5 (the split weight gradient)."""
+    names = ["k5_e1_g3", "k5_e3_g5", "k5_e6_g3", "k5_e6_g5"]
+    naive, lean = _pair(1, names, checkpoint="lean")
+    (chunk,) = lean.chunks()
+    assert {b.g1.kernel for b in chunk.blocks} == {3, 5}
+    x = torch.randn(2, 16, 12, 12)
+    alpha = torch.rand(len(names)) + 0.5
+    y0, g0 = _step(naive, x, alpha, lambda a: a)
+    y1, g1 = _step(lean, x, alpha, lambda a: a)
+    assert torch.allclose(y0, y1, rtol=1e-4, atol=1e-5)
+    _close(g0, g1, rtol=1e-3, atol=1e-4)
+    _buffers_close(naive, lean)

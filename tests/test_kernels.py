@@ -69,3 +69,13 @@ def test_switched_off_by_environment() -> None:
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_channel_range_in_place() -> None:
+    """A channel range of a wider channels-last tensor, and a narrower kernel inside it."""
+    x = torch.randn(2, 40, 9, 9).contiguous(memory_format=torch.channels_last)
+    g = torch.randn(2, 40, 9, 9).contiguous(memory_format=torch.channels_last)
+    full = kernels.dw_weight_grad(g, x, 5, 1, 2)
+    torch.testing.assert_close(kernels.dw_weight_grad(g, x, 5, 1, 2, (8, 29)), full[8:29])
+    centre = kernels.dw_weight_grad(g, x, 3, 1, 1, (0, 8))  # the 3x3 taps of a padded 5x5
+    torch.testing.assert_close(centre, full[:8, :, 1:4, 1:4], rtol=1e-4, atol=1e-4)

@@ -258,10 +258,23 @@ def _lean_ok(ch: _Chunk) -> bool:
 
 
 def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, update: bool = True) -> Tensor:
-    """:func:`_chunk_forward` in training, through the lean hand-written backward."""
+    """:func:`_chunk_forward` in training, through the lean hand-written backward.
+
+    The candidates are taken in the order of their Ghost cheap kernel, so that each cheap
+    kernel is one channel range of the (zero-padded) cheap conv.
+    """
+    order = sorted(range(len(ch.blocks)), key=lambda i: ch.blocks[i].g1.kernel)
+    if order != list(range(len(ch.blocks))):
+        ch = _Chunk(tuple(ch.positions[i] for i in order), tuple(ch.blocks[i] for i in order))
+        w = w[order]
     blocks = ch.blocks
     widths = [b.g1.width for b in blocks]
     gk = max(b.g1.kernel for b in blocks)
+    ends: dict[int, int] = {}
+    total = 0
+    for b, wi in zip(blocks, widths, strict=True):
+        total += wi
+        ends[b.g1.kernel] = total
     z1 = conv1x1(x, torch.cat([b.g1.primary.weight.flatten(1) for b in blocks]))
 
     def cat(ts: list[Tensor]) -> Tensor:
@@ -297,6 +310,7 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, update: bool = True) -
         q=blocks[0].g2.width,
         kernel=_k(blocks[0].dw),
         cheap_kernel=gk,
+        cheap_groups=tuple((end, kk) for kk, end in ends.items()),
         stride=int(blocks[0].dw.stride[0]),
         eps=float(blocks[0].dw_bn.eps),
         update=update,

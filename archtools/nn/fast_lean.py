@@ -50,7 +50,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from archtools.nn.fast_ops import CHANNELS_LAST, _dw_weight_grad, from_rows, seg_linear, to_rows
+from archtools.nn import kernels
+from archtools.nn.fast_ops import (
+    CHANNELS_LAST,
+    _dw_weight_grad,
+    from_rows,
+    seg_linear,
+    to_rows,
+)
 
 _aten = torch.ops.aten
 
@@ -74,6 +81,8 @@ class LeanSpec:
         q: Ghost-primary width of the projection (its output is ``2 q``).
         kernel: main depthwise kernel K.
         cheap_kernel: kernel of the (padded) Ghost cheap conv.
+        cheap_groups: ``(end channel, true kernel)`` of the cheap conv's channel ranges (the
+            candidates are ordered by cheap kernel, so each kernel is one range).
         stride: stride of the main depthwise conv.
         eps: batch-norm epsilon.
         update: advance the BN running statistics (False for a recomputation).
@@ -85,6 +94,7 @@ class LeanSpec:
     q: int
     kernel: int
     cheap_kernel: int
+    cheap_groups: tuple[tuple[int, int], ...]
     stride: int
     eps: float
     update: bool
@@ -150,6 +160,33 @@ def _dw_back(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> tuple[Tensor, Te
     )[0]
     gw = _dw_weight_grad(g4, x4, k, stride, p)
     return gx.contiguous(memory_format=CHANNELS_LAST), gw
+
+
+def _cheap_back(
+    g4: Tensor, x4: Tensor, w: Tensor, groups: tuple[tuple[int, int], ...]
+) -> tuple[Tensor, Tensor]:
+    """:func:`_dw_back` of the Ghost cheap conv, whose narrower kernels are zero-padded.
+
+    ``groups``: ``(end channel, true kernel)`` of consecutive channel ranges. The weight
+    gradient of a range with a narrower kernel is that kernel's (the padded taps' gradient
+    is dropped by the padding's backward anyway), computed in place on the range by the
+    native kernel; elsewhere the whole padded gradient is computed.
+    """
+    k = w.shape[-1]
+    if len(groups) == 1 or x4.dtype != torch.float32 or not kernels.available():
+        return _dw_back(g4, x4, w, 1)
+    p = k // 2
+    gx = _aten.convolution_backward(
+        g4, x4, w, None, [1, 1], [p, p], [1, 1], False, [0, 0], x4.shape[1],
+        [True, False, False],
+    )[0]  # fmt: skip
+    parts, lo = [], 0
+    for hi, kk in groups:
+        part = kernels.dw_weight_grad(g4, x4, kk, 1, kk // 2, (lo, hi))
+        d = (k - kk) // 2
+        parts.append(F.pad(part, [d, d, d, d]) if d else part)
+        lo = hi
+    return gx.contiguous(memory_format=CHANNELS_LAST), torch.cat(parts)
 
 
 def _bn_act_back(
@@ -308,7 +345,7 @@ class LeanExpand(torch.autograd.Function):
         # Ghost cheap conv
         g_c1, g_gc, g_bc = _bn_act_back(to_rows(g_cheap), pre_ch, c1r, gc, mc, ic, eps)
         del g_cheap, pre_ch
-        g_prim2, g_wc = _dw_back(from_rows(g_c1, n, h, w), prim4, wc, 1)
+        g_prim2, g_wc = _cheap_back(from_rows(g_c1, n, h, w), prim4, wc, spec.cheap_groups)
         del g_c1, prim4
         g_prim_rows = to_rows(g_prim).add_(to_rows(g_prim2))
         del g_prim2

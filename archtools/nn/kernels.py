@@ -10,8 +10,9 @@ ninja). Where no compiler is found, or ``ARCHTOOLS_NATIVE=0`` is set, :func:`ava
 returns False and :mod:`archtools.nn.fast_ops` keeps its pure-torch path (column strips).
 
 The kernel: for every output row ``(n, oh)`` and every tap ``(i, j)``, it accumulates
-``g[n, oh, ow, c] * x[n, oh*s + i - p, ow*s + j - p, c]`` over ``ow`` in registers, 32
-channels at a time (the channel loop is contiguous in channels-last memory and vectorises).
+``g[n, oh, ow, c] * x[n, oh*s + i - p, ow*s + j - p, c]`` over ``ow`` in registers, in
+blocks of 32, 16 and 8 channels (the channel loop is contiguous in channels-last memory and
+vectorises).
 Rows are split between ``torch.get_num_threads()`` Python threads (``ctypes`` releases the
 GIL), each into its own accumulator; the accumulators are summed at the end. The sum runs in
 float32 in another order than oneDNN's, so results agree with it to float rounding.
@@ -51,50 +52,52 @@ from torch import Tensor
 
 _SOURCE = r"""
 #include <stddef.h>
-#define CB 32
 
-/* Depthwise-conv weight gradient, channels-last, rows [r0, r1) of the N*Ho output rows.
-   x: (N, H, W, C); g: (N, Ho, Wo, C); acc: (K*K, C), accumulated into. */
+/* acc[c] += sum over ow of g[ow, c] * x[ow*S + j - P, c] for a block of CB channels,
+   the partial sums kept in registers (CB is a constant: the loop vectorises). */
+#define BLOCK(CB)                                                                  \
+    for (; c0 + CB <= C; c0 += CB) {                                               \
+        float t[CB];                                                               \
+        for (int c = 0; c < CB; ++c) t[c] = 0.0f;                                  \
+        for (long ow = ow0; ow < ow1; ++ow) {                                      \
+            const float *gp = grow + (size_t)ow * L + c0;                          \
+            const float *xp = xrow + (size_t)(ow * S + j - P) * L + c0;            \
+            for (int c = 0; c < CB; ++c) t[c] += gp[c] * xp[c];                    \
+        }                                                                          \
+        for (int c = 0; c < CB; ++c) a[c0 + c] += t[c];                            \
+    }
+
+/* Depthwise-conv weight gradient, channels-last, rows [r0, r1) of the N*Ho output rows, for
+   C channels of pixels L floats apart (L >= C: a channel range of a wider tensor).
+   x: (N, H, W, L); g: (N, Ho, Wo, L); acc: (K*K, C), accumulated into. */
 void dw_wgrad_rows(const float *restrict x, const float *restrict g, float *restrict acc,
-                   long N, long H, long W, long C, long Ho, long Wo,
+                   long N, long H, long W, long C, long L, long Ho, long Wo,
                    long K, long S, long P, long r0, long r1)
 {
     (void)N;
     for (long r = r0; r < r1; ++r) {
         long n = r / Ho, oh = r % Ho;
-        const float *grow = g + (size_t)(n * Ho + oh) * Wo * C;
-        /* channel blocks outermost: one block's slab of the g row stays in L1 over all taps */
-        for (long c0 = 0; c0 < C; c0 += CB) {
-            long cb = C - c0 < CB ? C - c0 : CB;
-            for (long i = 0; i < K; ++i) {
-                long ih = oh * S + i - P;
-                if (ih < 0 || ih >= H) continue;
-                const float *xrow = x + (size_t)(n * H + ih) * W * C + c0;
-                for (long j = 0; j < K; ++j) {
-                    long lo = P - j, hi = W - 1 + P - j;   /* need lo <= ow*S <= hi */
-                    long ow0 = lo <= 0 ? 0 : (lo + S - 1) / S;
-                    long ow1 = hi < 0 ? 0 : hi / S + 1;
-                    if (ow1 > Wo) ow1 = Wo;
-                    if (ow0 >= ow1) continue;
-                    float *a = acc + (size_t)(i * K + j) * C + c0;
-                    if (cb == CB) {
-                        float t[CB];
-                        for (int c = 0; c < CB; ++c) t[c] = 0.0f;
-                        for (long ow = ow0; ow < ow1; ++ow) {
-                            const float *gp = grow + (size_t)ow * C + c0;
-                            const float *xp = xrow + (size_t)(ow * S + j - P) * C;
-                            for (int c = 0; c < CB; ++c) t[c] += gp[c] * xp[c];
-                        }
-                        for (int c = 0; c < CB; ++c) a[c] += t[c];
-                    } else {
-                        for (long c = 0; c < cb; ++c) {
-                            float t = 0.0f;
-                            for (long ow = ow0; ow < ow1; ++ow)
-                                t += grow[(size_t)ow * C + c0 + c]
-                                     * xrow[(size_t)(ow * S + j - P) * C + c];
-                            a[c] += t;
-                        }
-                    }
+        const float *grow = g + (size_t)(n * Ho + oh) * Wo * L;
+        for (long i = 0; i < K; ++i) {
+            long ih = oh * S + i - P;
+            if (ih < 0 || ih >= H) continue;
+            const float *xrow = x + (size_t)(n * H + ih) * W * L;
+            for (long j = 0; j < K; ++j) {
+                long lo = P - j, hi = W - 1 + P - j;   /* need lo <= ow*S <= hi */
+                long ow0 = lo <= 0 ? 0 : (lo + S - 1) / S;
+                long ow1 = hi < 0 ? 0 : hi / S + 1;
+                if (ow1 > Wo) ow1 = Wo;
+                if (ow0 >= ow1) continue;
+                float *a = acc + (size_t)(i * K + j) * C;
+                long c0 = 0;
+                BLOCK(32)
+                BLOCK(16)
+                BLOCK(8)
+                for (; c0 < C; ++c0) {
+                    float t = 0.0f;
+                    for (long ow = ow0; ow < ow1; ++ow)
+                        t += grow[(size_t)ow * L + c0] * xrow[(size_t)(ow * S + j - P) * L + c0];
+                    a[c0] += t;
                 }
             }
         }
@@ -148,7 +151,7 @@ def _compile() -> ctypes.CDLL:
     lib_ = ctypes.CDLL(str(out))
     fn = lib_.dw_wgrad_rows
     fn.restype = None
-    fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 11
+    fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 12
     return lib_
 
 
@@ -189,7 +192,13 @@ def _threads() -> ThreadPoolExecutor:
     return _pool
 
 
-def dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
+SERIAL_MACS = 2_000_000
+"""Below this many multiply-adds a gradient runs in the calling thread (no hand-off)."""
+
+
+def dw_weight_grad(
+    g: Tensor, x: Tensor, k: int, s: int, p: int, channels: tuple[int, int] | None = None
+) -> Tensor:
     """Weight gradient (C, 1, k, k) of a depthwise conv (stride ``s``, pad ``p``, no dilation).
 
     Args:
@@ -198,9 +207,11 @@ def dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
         k: kernel size.
         s: stride.
         p: padding.
+        channels: ``(lo, hi)``: the gradient of channels ``lo:hi`` only (read in place from
+            channels-last ``g`` and ``x``), shape (hi - lo, 1, k, k).
 
     Returns:
-        (C, 1, k, k) float32.
+        (C, 1, k, k) float32 (or the channel range's).
 
     Raises:
         RuntimeError: when the native kernel is not :func:`available`.
@@ -208,18 +219,22 @@ def dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
     if not available() or _lib is None:
         raise RuntimeError(f"native kernels not available: {_error or 'disabled'}")
     t0 = time.perf_counter()
-    n, c, h, w = x.shape
+    n, width, h, w = x.shape
     ho, wo = g.shape[-2:]
+    lo, hi = channels if channels is not None else (0, width)
+    c = hi - lo
     xc = x.permute(0, 2, 3, 1).contiguous()  # a view's storage when x is channels-last
     gc = g.permute(0, 2, 3, 1).contiguous()
     rows = n * ho
-    parts = min(max(1, torch.get_num_threads()), rows)
+    work = rows * wo * c * k * k
+    parts = 1 if work < SERIAL_MACS else min(max(1, torch.get_num_threads()), rows)
     accs = [torch.zeros(k * k, c, dtype=torch.float32) for _ in range(parts)]
     fn = _lib.dw_wgrad_rows
     bounds = [rows * t // parts for t in range(parts + 1)]
+    xp, gp = xc.data_ptr() + 4 * lo, gc.data_ptr() + 4 * lo
 
     def run(t: int) -> None:
-        fn(xc.data_ptr(), gc.data_ptr(), accs[t].data_ptr(), n, h, w, c, ho, wo, k, s, p,
+        fn(xp, gp, accs[t].data_ptr(), n, h, w, c, width, ho, wo, k, s, p,
            bounds[t], bounds[t + 1])  # fmt: skip
 
     if parts == 1:
