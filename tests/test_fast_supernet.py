@@ -148,15 +148,26 @@ def test_lean_recomputed_in_pieces_equals_naive() -> None:
     _buffers_close(naive, lean)
 
 
-def test_lean_float32_with_native_kernel() -> None:
-    """float32 at a size where the native depthwise gradient runs (when a compiler is here)."""
-    naive, lean = _pair(0, RESTRICTED, checkpoint="lean")
-    x = torch.randn(2, 32, 16, 16)
-    alpha = torch.rand(len(RESTRICTED)) + 0.5
+@pytest.mark.parametrize(
+    ("layer", "names", "size"),
+    [
+        (0, RESTRICTED, 16),  # one candidate per chunk
+        (1, ["k5_e1_g3", "k5_e3_g5", "k5_e6_g3", "k5_e6_g5"], 12),  # cheap kernels 3 and 5
+    ],
+)
+def test_lean_float32_with_native_kernel(layer: int, names: list[str], size: int) -> None:
+    """float32, where the native depthwise gradient runs (when a compiler is here)."""
+    naive, lean = _pair(layer, names, checkpoint="lean")
+    x = torch.randn(2, LAYERS[layer].cin, size, size)
+    alpha = torch.rand(len(names)) + 0.5
     y0, g0 = _step(naive, x, alpha, lambda a: a)
     y1, g1 = _step(lean, x, alpha, lambda a: a)
     assert torch.allclose(y0, y1, rtol=1e-4, atol=1e-5)
     _close(g0, g1, rtol=1e-3, atol=1e-4)
+    _buffers_close(naive, lean)
+    if layer == 1:  # the split weight gradient of the padded cheap conv
+        (chunk,) = lean.chunks()
+        assert {b.g1.kernel for b in chunk.blocks} == {3, 5}
 
 
 def test_finer_recomputation_in_pieces_gives_the_same_result() -> None:
@@ -318,18 +329,3 @@ def test_activations_option_reaches_the_layers() -> None:
     assert build_search_config({}, {"activations": "none"}).activations == "none"
     with pytest.raises(ArchtoolsError, match="activations"):
         build_search_config({}, {"activations": "sometimes"})
-
-
-def test_lean_float32_mixed_cheap_kernels() -> None:
-    """A chunk whose candidates mix Ghost cheap kernels 3 and 5 (the split weight gradient)."""
-    names = ["k5_e1_g3", "k5_e3_g5", "k5_e6_g3", "k5_e6_g5"]
-    naive, lean = _pair(1, names, checkpoint="lean")
-    (chunk,) = lean.chunks()
-    assert {b.g1.kernel for b in chunk.blocks} == {3, 5}
-    x = torch.randn(2, 16, 12, 12)
-    alpha = torch.rand(len(names)) + 0.5
-    y0, g0 = _step(naive, x, alpha, lambda a: a)
-    y1, g1 = _step(lean, x, alpha, lambda a: a)
-    assert torch.allclose(y0, y1, rtol=1e-4, atol=1e-5)
-    _close(g0, g1, rtol=1e-3, atol=1e-4)
-    _buffers_close(naive, lean)
