@@ -17,13 +17,14 @@ run twice) and applies the aten backward kernels directly (``native_batch_norm_b
 ``silu_backward``, ``convolution_backward``). No concatenation of the expansion is ever
 made: the main depthwise conv runs on the primary half and on the cheap half of every
 candidate's expansion separately (a depthwise conv is per channel), and the Ghost cheap
-convs of kernel 3 run as kernel 5 with zero-padded weights, so each stage is one op.
+convs of kernel 3 run as kernel 5 with zero-padded weights (their weight gradient is
+computed as a 3x3 one on their channel range), so each stage is one op.
 
 The function is exact: the same arithmetic as the naive blocks up to float summation order
-(float64 tests agree with the naive layer to ~1e-12). BN running statistics are updated once
-per forward, as each module's own forward would. It is used for CPU training steps with
-gradients when every candidate's expansion and output width are even (true throughout
-``fpgnas-v1``); anything else takes the autograd path of :mod:`archtools.nn.fast`.
+(float64: ~1e-14 relative on whole layers; the tests require 1e-10). BN running statistics
+are updated once per forward, as each module's own forward would. It is used for CPU
+training steps with gradients when every candidate's expansion and output width are even
+(true throughout ``fpgnas-v1``); anything else takes the autograd path of :mod:`archtools.nn.fast`.
 
 Example:
     >>> import torch
@@ -53,7 +54,7 @@ from torch import Tensor, nn
 from archtools.nn import kernels
 from archtools.nn.fast_ops import (
     CHANNELS_LAST,
-    _dw_weight_grad,
+    depthwise_weight_grad,
     from_rows,
     seg_linear,
     to_rows,
@@ -158,7 +159,7 @@ def _dw_back(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> tuple[Tensor, Te
     gx = _aten.convolution_backward(
         g4, x4, w, None, [stride] * 2, [p, p], [1, 1], False, [0, 0], c, [True, False, False]
     )[0]
-    gw = _dw_weight_grad(g4, x4, k, stride, p)
+    gw = depthwise_weight_grad(g4, x4, k, stride, p)
     return gx.contiguous(memory_format=CHANNELS_LAST), gw
 
 

@@ -128,8 +128,18 @@ def batch_norm_cat(
     return F.silu(y) if act else y
 
 
-def _dw_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
-    """Weight gradient (C, 1, k, k) of a depthwise conv (stride s, pad p) on CPU."""
+def depthwise_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
+    """Weight gradient (C, 1, k, k) of a depthwise conv (stride s, pad p) on CPU.
+
+    K <= 3: oneDNN's depthwise kernel. K > 3: the native kernel (:mod:`archtools.nn.kernels`)
+    for float32 where it is available, else oneDNN's depthwise kernel in column strips of
+    width <= 3 (its generic path for wide kernels is slow).
+
+    Example:
+        >>> x, g = torch.randn(1, 4, 6, 6), torch.randn(1, 4, 6, 6)
+        >>> depthwise_weight_grad(g, x, 5, 1, 2).shape
+        torch.Size([4, 1, 5, 5])
+    """
     c = x.shape[1]
     if k > STRIP and x.dtype == torch.float32 and kernels.available():
         return kernels.dw_weight_grad(g, x, k, s, p)
@@ -173,7 +183,7 @@ class _DepthwiseConv(torch.autograd.Function):
                 [True, False, False],
             )[0]  # fmt: skip
         if ctx.needs_input_grad[1]:
-            gw = _dw_weight_grad(grad, x, weight.shape[-1], s, p)
+            gw = depthwise_weight_grad(grad, x, weight.shape[-1], s, p)
         return gx, gw, None
 
 
