@@ -79,3 +79,24 @@ def test_channel_range_in_place() -> None:
     torch.testing.assert_close(kernels.dw_weight_grad(g, x, 5, 1, 2, (8, 29)), full[8:29])
     centre = kernels.dw_weight_grad(g, x, 3, 1, 1, (0, 8))  # the 3x3 taps of a padded 5x5
     torch.testing.assert_close(centre, full[:8, :, 1:4, 1:4], rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize(("rows", "cols"), [(37, 13), (4096, 96)])  # serial; split in threads
+def test_batch_norm_silu_kernels_match_autograd(rows: int, cols: int) -> None:
+    gen = torch.Generator().manual_seed(rows)
+    z = torch.randn(rows, cols, generator=gen) * 2 + 0.5
+    gamma, beta = torch.rand(cols, generator=gen) + 0.5, torch.randn(cols, generator=gen)
+    ga = torch.randn(rows, cols, generator=gen)
+    mean, var = kernels.bn_stats(z)
+    torch.testing.assert_close(mean, z.mean(0), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(var, z.var(0, unbiased=False), rtol=1e-5, atol=1e-6)
+    invstd = torch.rsqrt(var + 1e-5)
+    zz, gg, bb = (t.double().requires_grad_() for t in (z, gamma, beta))
+    ref = torch.nn.functional.silu(torch.nn.functional.batch_norm(zz, None, None, gg, bb, True))
+    scale = gamma * invstd
+    act = kernels.silu_affine(z, scale, beta - mean * scale)
+    torch.testing.assert_close(act.double(), ref.detach(), rtol=1e-5, atol=1e-5)
+    got = kernels.bn_silu_backward(ga, z, gamma, beta, mean, invstd)
+    want = torch.autograd.grad(ref, [zz, gg, bb], ga.double())
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g.double(), w, rtol=1e-4, atol=1e-4)

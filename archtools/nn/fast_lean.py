@@ -118,8 +118,10 @@ def _bn_act(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """``silu(BN(rows))`` with batch statistics; advances the parts' running statistics.
 
-    aten's batch-norm kernel updates concatenated copies of the running statistics exactly as
-    each module's forward would; the copies are written back to the modules' channels.
+    On float32 with the native kernels (:mod:`archtools.nn.kernels`): one statistics pass
+    (float64 sums) and one fused normalise + SiLU pass, the running statistics advanced as
+    ``BatchNorm2d`` does (unbiased variance). Otherwise aten's batch-norm kernel updates
+    concatenated copies of the running statistics, written back to the modules' channels.
 
     Returns:
         (activation, batch mean, batch inverse standard deviation).
@@ -132,6 +134,22 @@ def _bn_act(
         else 1.0 / (float(tracked) + 1.0 if tracked is not None else 1.0)
     )
     have = all(p.bn.running_mean is not None and p.bn.running_var is not None for p in parts)
+    if _native(rows):
+        mean, var = kernels.bn_stats(rows)
+        invstd = torch.rsqrt(var + eps)
+        scale = gamma * invstd
+        act = kernels.silu_affine(rows, scale, beta - mean * scale)
+        if have and update:
+            count = rows.shape[0]
+            unbiased = var * (count / max(count - 1, 1))
+            off = 0
+            for p in parts:
+                k = p.hi - p.lo
+                rm_, rv_ = cast(Tensor, p.bn.running_mean), cast(Tensor, p.bn.running_var)
+                rm_[p.lo : p.hi].mul_(1.0 - momentum).add_(mean[off : off + k], alpha=momentum)
+                rv_[p.lo : p.hi].mul_(1.0 - momentum).add_(unbiased[off : off + k], alpha=momentum)
+                off += k
+        return act, mean, invstd
     rm = rv = None
     if have and update:
         rm = torch.cat([cast(Tensor, p.bn.running_mean)[p.lo : p.hi] for p in parts])
@@ -190,11 +208,32 @@ def _cheap_back(
     return gx.contiguous(memory_format=CHANNELS_LAST), torch.cat(parts)
 
 
+def _native(rows: Tensor) -> bool:
+    """Whether the fused native BN + SiLU kernels take this (CPU float32) tensor."""
+    return rows.dtype == torch.float32 and rows.device.type == "cpu" and kernels.available()
+
+
+def _act(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
+    """``silu(BN(rows))`` from given batch statistics (the backward's recompute)."""
+    scale = gamma * invstd
+    if _native(rows):
+        return kernels.silu_affine(rows, scale, beta - mean * scale)
+    return F.silu(torch.addcmul(beta - mean * scale, rows, scale))
+
+
 def _bn_act_back(
-    ga: Tensor, pre: Tensor, rows: Tensor, gamma: Tensor, mean: Tensor, invstd: Tensor, eps: float
+    ga: Tensor,
+    rows: Tensor,
+    gamma: Tensor,
+    beta: Tensor,
+    mean: Tensor,
+    invstd: Tensor,
+    eps: float,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Gradients (input, gamma, beta) of ``silu(BN(rows))`` given ``pre = BN(rows)``."""
-    gy = _aten.silu_backward(ga, pre)
+    """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics."""
+    if _native(rows):
+        return kernels.bn_silu_backward(ga, rows, gamma, beta, mean, invstd)
+    gy = _aten.silu_backward(ga, _pre(rows, gamma, beta, mean, invstd))
     gz, gg, gb = _aten.native_batch_norm_backward(
         gy, rows, gamma, None, None, mean, invstd, True, eps, [True, True, True]
     )
@@ -303,9 +342,8 @@ class LeanExpand(torch.autograd.Function):
             sep = [t.detach().requires_grad_() for t in se_params]
             ep, ec = ctx.se(ppg, pcg, sep, spec.reduced)
         # projection: weight gradients and the gradient of the excited halves
-        pre_p = _pre(dpr, gdp, bdp, mdp, idp)
-        pre_c = _pre(dcr, gdc, bdc, mdc, idc)
-        ap, ac = F.silu(pre_p).view(n, hw, big_p), F.silu(pre_c).view(n, hw, big_p)
+        ap = _act(dpr, gdp, bdp, mdp, idp).view(n, hw, big_p)
+        ac = _act(dcr, gdc, bdc, mdc, idc).view(n, hw, big_p)
         ep_d, ec_d = ep.detach(), ec.detach()
         exp_rows = (ap * ep_d[:, None, :]).view(-1, big_p)
         exc_rows = (ac * ec_d[:, None, :]).view(-1, big_p)
@@ -330,27 +368,25 @@ class LeanExpand(torch.autograd.Function):
         g_pp, g_pc, g_se = grads[0], grads[1], grads[2:]
         g_ap = g_exp.mul_(ep_d[:, None, :]).add_(g_pp[:, None, :] / hw).view(-1, big_p)
         g_ac = g_exc.mul_(ec_d[:, None, :]).add_(g_pc[:, None, :] / hw).view(-1, big_p)
-        g_dp, g_gdp, g_bdp = _bn_act_back(g_ap, pre_p, dpr, gdp, mdp, idp, eps)
-        del g_ap, pre_p
-        g_dc, g_gdc, g_bdc = _bn_act_back(g_ac, pre_c, dcr, gdc, mdc, idc, eps)
-        del g_ac, pre_c
+        g_dp, g_gdp, g_bdp = _bn_act_back(g_ap, dpr, gdp, bdp, mdp, idp, eps)
+        del g_ap
+        g_dc, g_gdc, g_bdc = _bn_act_back(g_ac, dcr, gdc, bdc, mdc, idc, eps)
+        del g_ac
         # main depthwise conv of both halves
-        pre_1 = _pre(z1r, g1, b1, m1, i1)
-        prim4 = from_rows(F.silu(pre_1), n, h, w)
+        prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
         g_prim, g_wdp = _dw_back(from_rows(g_dp, n, ho, wo), prim4, wdp, s)
         del g_dp
-        pre_ch = _pre(c1r, gc, bc, mc, ic)
-        cheap4 = from_rows(F.silu(pre_ch), n, h, w)
+        cheap4 = from_rows(_act(c1r, gc, bc, mc, ic), n, h, w)
         g_cheap, g_wdc = _dw_back(from_rows(g_dc, n, ho, wo), cheap4, wdc, s)
         del g_dc, cheap4
         # Ghost cheap conv
-        g_c1, g_gc, g_bc = _bn_act_back(to_rows(g_cheap), pre_ch, c1r, gc, mc, ic, eps)
-        del g_cheap, pre_ch
+        g_c1, g_gc, g_bc = _bn_act_back(to_rows(g_cheap), c1r, gc, bc, mc, ic, eps)
+        del g_cheap
         g_prim2, g_wc = _cheap_back(from_rows(g_c1, n, h, w), prim4, wc, spec.cheap_groups)
         del g_c1, prim4
         g_prim_rows = to_rows(g_prim).add_(to_rows(g_prim2))
         del g_prim2
-        g_z1, g_g1, g_b1 = _bn_act_back(g_prim_rows, pre_1, z1r, g1, m1, i1, eps)
+        g_z1, g_g1, g_b1 = _bn_act_back(g_prim_rows, z1r, g1, b1, m1, i1, eps)
         per_grads: list[Tensor] = []
         for i in range(m):
             per_grads += [*g_se[4 * i : 4 * i + 4], g_w2[i]]

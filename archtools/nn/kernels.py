@@ -13,9 +13,16 @@ The kernel: for every output row ``(n, oh)`` and every tap ``(i, j)``, it accumu
 ``g[n, oh, ow, c] * x[n, oh*s + i - p, ow*s + j - p, c]`` over ``ow`` in registers, in
 blocks of 32, 16 and 8 channels (the channel loop is contiguous in channels-last memory and
 vectorises).
-Rows are split between ``torch.get_num_threads()`` Python threads (``ctypes`` releases the
-GIL), each into its own accumulator; the accumulators are summed at the end. The sum runs in
-float32 in another order than oneDNN's, so results agree with it to float rounding.
+Rows are split among OpenMP threads: the library is built with ``-fopenmp`` and its
+``libgomp.so.1`` resolves to the copy torch has loaded, so the kernels run on torch's own
+thread pool (``torch.get_num_threads()``). Per-thread partial sums are added in thread order,
+so results repeat exactly for a given thread count; they agree with oneDNN's to float
+rounding.
+
+The same library holds fused batch-norm + SiLU kernels for the lean training path
+(:mod:`archtools.nn.fast_lean`): :func:`bn_stats` (float64 sums, one pass),
+:func:`silu_affine` (normalise + SiLU, one pass) and :func:`bn_silu_backward` (two passes
+instead of aten's five). Their exponential is a Cephes-style polynomial (~1e-7 relative).
 
 The cache directory is ``$ARCHTOOLS_CACHE_DIR/kernels`` (default ``~/.cache/archtools``);
 the library's file name holds a hash of the source, the compiler command and the CPU's
@@ -44,7 +51,6 @@ import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
@@ -52,6 +58,7 @@ from torch import Tensor
 
 _SOURCE = r"""
 #include <stddef.h>
+#include <stdlib.h>
 
 /* acc[c] += sum over ow of g[ow, c] * x[ow*S + j - P, c] for a block of CB channels,
    the partial sums kept in registers (CB is a constant: the loop vectorises). */
@@ -103,14 +110,224 @@ void dw_wgrad_rows(const float *restrict x, const float *restrict g, float *rest
         }
     }
 }
+
+/* ---- batch norm + SiLU over rows (R, C), float32, row ranges [r0, r1) ---- */
+static inline float exp_clamped(float x)  /* exp(x), x clamped to [-87, 88]; ~1e-7 rel. */
+{
+    x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
+    float t = x * 1.44269504088896341f;
+    float fi = (t + 12582912.0f) - 12582912.0f;  /* nearest integer (|t| < 2^22) */
+    float f = t - fi;
+    float p = 1.535336188319500e-4f;             /* 2^f on [-0.5, 0.5] (Cephes exp2f) */
+    p = p * f + 1.339887440266574e-3f;
+    p = p * f + 9.618437357674640e-3f;
+    p = p * f + 5.550332471162809e-2f;
+    p = p * f + 2.402264791363012e-1f;
+    p = p * f + 6.931472028550421e-1f;
+    p = p * f + 1.0f;
+    union { float f; int i; } u;
+    u.i = ((int)fi + 127) << 23;
+    return p * u.f;
+}
+
+void bn_stats_rows(const float *restrict z, double *restrict s, double *restrict sq,
+                   long C, long r0, long r1)
+{
+    for (long r = r0; r < r1; ++r) {
+        const float *zr = z + (size_t)r * C;
+        for (long c = 0; c < C; ++c) {
+            double v = zr[c];
+            s[c] += v;
+            sq[c] += v * v;
+        }
+    }
+}
+
+void silu_affine_rows(const float *restrict z, float *restrict a, const float *restrict scale,
+                      const float *restrict shift, long C, long r0, long r1)
+{
+    for (long r = r0; r < r1; ++r) {
+        const float *zr = z + (size_t)r * C;
+        float *ar = a + (size_t)r * C;
+        for (long c = 0; c < C; ++c) {
+            float u = zr[c] * scale[c] + shift[c];
+            ar[c] = u / (1.0f + exp_clamped(-u));
+        }
+    }
+}
+
+void bnsilu_reduce_rows(const float *restrict ga, const float *restrict z,
+                        const float *restrict scale, const float *restrict shift,
+                        const float *restrict mean, float *restrict gy_out,
+                        double *restrict s1, double *restrict s2, long C, long r0, long r1)
+{
+    /* gy = silu'(u) * ga written out; its column sums (and with z - mean) accumulated in
+       float over blocks of 64 rows, then in double */
+    float *t1 = (float *)calloc((size_t)C, sizeof(float));
+    float *t2 = (float *)calloc((size_t)C, sizeof(float));
+    if (!t1 || !t2) { free(t1); free(t2); return; }
+    for (long r = r0; r < r1; ++r) {
+        const float *gr = ga + (size_t)r * C, *zr = z + (size_t)r * C;
+        float *out = gy_out + (size_t)r * C;
+        for (long c = 0; c < C; ++c) {
+            float u = zr[c] * scale[c] + shift[c];
+            float sg = 1.0f / (1.0f + exp_clamped(-u));
+            float gy = gr[c] * sg * (1.0f + u * (1.0f - sg));
+            out[c] = gy;
+            t1[c] += gy;
+            t2[c] += gy * (zr[c] - mean[c]);
+        }
+        if ((r - r0) % 64 == 63 || r == r1 - 1) {
+            for (long c = 0; c < C; ++c) {
+                s1[c] += t1[c]; s2[c] += t2[c]; t1[c] = 0.0f; t2[c] = 0.0f;
+            }
+        }
+    }
+    free(t1); free(t2);
+}
+
+/* in place: gz = ka * gy + kb * z + kc, gy read from (and gz written to) the same buffer */
+void bnsilu_apply_rows(float *restrict gz, const float *restrict z,
+                       const float *restrict ka, const float *restrict kb,
+                       const float *restrict kc, long C, long r0, long r1)
+{
+    for (long r = r0; r < r1; ++r) {
+        float *g = gz + (size_t)r * C;
+        const float *zr = z + (size_t)r * C;
+        for (long c = 0; c < C; ++c) g[c] = ka[c] * g[c] + kb[c] * zr[c] + kc[c];
+    }
+}
+
+/* ---- drivers: rows split among the OpenMP threads (torch's own runtime when linked to
+   it), per-thread partial sums added in thread order afterwards (deterministic for a
+   given thread count); par == 0 runs in the calling thread ---- */
+#ifdef _OPENMP
+#include <omp.h>
+#define NT_MAX() (par ? omp_get_max_threads() : 1)
+#else
+#define NT_MAX() 1
+#endif
+
+static void add_parts(float *dst, const float *parts, int nt, size_t n) {
+    for (int t = 0; t < nt; ++t)
+        for (size_t i = 0; i < n; ++i) dst[i] += parts[(size_t)t * n + i];
+}
+
+int dw_wgrad(const float *x, const float *g, float *acc, long N, long H, long W, long C,
+             long L, long Ho, long Wo, long K, long S, long P, long par)
+{
+    long rows = N * Ho;
+    int nt = NT_MAX();
+    size_t n = (size_t)K * K * C;
+    float *parts = (float *)calloc((size_t)nt * n, sizeof(float));
+    if (!parts) return 1;
+    int used = 1;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#pragma omp single
+        used = k;
+#endif
+        dw_wgrad_rows(x, g, parts + (size_t)t * n, N, H, W, C, L, Ho, Wo, K, S, P,
+                      rows * t / k, rows * (t + 1) / k);
+    }
+    add_parts(acc, parts, used, n);
+    free(parts);
+    return 0;
+}
+
+int bn_stats(const float *z, double *s, double *sq, long R, long C, long par)
+{
+    int nt = NT_MAX();
+    double *ps = (double *)calloc((size_t)nt * C * 2, sizeof(double));
+    if (!ps) return 1;
+    int used = 1;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#pragma omp single
+        used = k;
+#endif
+        bn_stats_rows(z, ps + (size_t)t * 2 * C, ps + (size_t)t * 2 * C + C, C,
+                      R * t / k, R * (t + 1) / k);
+    }
+    for (int t = 0; t < used; ++t)
+        for (long c = 0; c < C; ++c) {
+            s[c] += ps[(size_t)t * 2 * C + c];
+            sq[c] += ps[(size_t)t * 2 * C + C + c];
+        }
+    free(ps);
+    return 0;
+}
+
+int silu_affine(const float *z, float *a, const float *scale, const float *shift, long R,
+                long C, long par)
+{
+    int nt = NT_MAX();
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#endif
+        silu_affine_rows(z, a, scale, shift, C, R * t / k, R * (t + 1) / k);
+    }
+    return 0;
+}
+
+int bnsilu_backward(const float *ga, const float *z, const float *scale, const float *shift,
+                    const float *mean, const float *gamma, const float *invstd, float *gz,
+                    double *s1, double *s2, long R, long C, long par)
+{
+    int nt = NT_MAX();
+    double *ps = (double *)calloc((size_t)nt * C * 2, sizeof(double));
+    float *k3 = (float *)malloc((size_t)C * 3 * sizeof(float));
+    if (!ps || !k3) { free(ps); free(k3); return 1; }
+    int used = 1;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#pragma omp single
+        used = k;
+#endif
+        long r0 = R * t / k, r1 = R * (t + 1) / k;
+        bnsilu_reduce_rows(ga, z, scale, shift, mean, gz, ps + (size_t)t * 2 * C,
+                           ps + (size_t)t * 2 * C + C, C, r0, r1);
+#pragma omp barrier
+#pragma omp single
+        {
+            for (int u = 0; u < used; ++u)
+                for (long c = 0; c < C; ++c) {
+                    s1[c] += ps[(size_t)u * 2 * C + c];
+                    s2[c] += ps[(size_t)u * 2 * C + C + c];
+                }
+            for (long c = 0; c < C; ++c) {  /* gz = ka * gy + kb * z + kc */
+                double inv = invstd[c], ka = (double)gamma[c] * inv;
+                double kb = -ka * inv * inv * s2[c] / (double)R;
+                double kc = -ka * s1[c] / (double)R - kb * (double)mean[c];
+                k3[c] = (float)ka; k3[C + c] = (float)kb; k3[2 * C + c] = (float)kc;
+            }
+        }
+        bnsilu_apply_rows(gz, z, k3, k3 + C, k3 + 2 * C, C, r0, r1);
+    }
+    free(ps); free(k3);
+    return 0;
+}
 """
 
-_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-std=c99", "-fno-math-errno"]
+_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-std=c99", "-fno-math-errno", "-fopenmp"]
+"""``-fopenmp``: the library needs ``libgomp.so.1``, which the loader resolves to the copy torch
+has already loaded (its own OpenMP runtime: the kernels share torch's threads)."""
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
 _error = ""
-_pool: ThreadPoolExecutor | None = None
 _seconds = [0.0]
 
 
@@ -149,9 +366,17 @@ def _compile() -> ctypes.CDLL:
                 raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:500]}")
             os.replace(lib, out)  # atomic: a concurrent build leaves one complete file
     lib_ = ctypes.CDLL(str(out))
-    fn = lib_.dw_wgrad_rows
-    fn.restype = None
-    fn.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 12
+    ptr, long = ctypes.c_void_p, ctypes.c_long
+    signatures = {
+        "dw_wgrad": [ptr] * 3 + [long] * 11,
+        "bn_stats": [ptr] * 3 + [long] * 3,
+        "silu_affine": [ptr] * 4 + [long] * 3,
+        "bnsilu_backward": [ptr] * 10 + [long] * 3,
+    }
+    for name, args in signatures.items():
+        fn = getattr(lib_, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = args
     return lib_
 
 
@@ -180,19 +405,96 @@ def load_error() -> str:
 
 
 def native_seconds() -> float:
-    """Wall seconds spent in :func:`dw_weight_grad` so far in this process (for profiles)."""
+    """Wall seconds spent in the native kernels so far in this process (for profiles)."""
     return _seconds[0]
 
 
-def _threads() -> ThreadPoolExecutor:
-    global _pool
-    n = max(1, torch.get_num_threads())
-    if _pool is None or _pool._max_workers != n:
-        _pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="archtools-dw")
-    return _pool
+def _lib_or_raise() -> ctypes.CDLL:
+    if not available() or _lib is None:
+        raise RuntimeError(f"native kernels not available: {_error or 'disabled'}")
+    return _lib
 
 
-SERIAL_MACS = 2_000_000
+def _par(work: int) -> int:
+    """1: split the work among the OpenMP threads; 0: run it in the calling thread."""
+    return int(work >= SERIAL_MACS and torch.get_num_threads() > 1)
+
+
+def _check(rc: int, name: str) -> None:
+    if rc != 0:
+        raise MemoryError(f"native kernel {name}: out of memory")
+
+
+def bn_stats(rows: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-column mean and biased variance of a contiguous float32 (R, C) matrix.
+
+    Sums run in float64 (one pass), so ``E[x^2] - E[x]^2`` keeps float32 accuracy.
+
+    Example:
+        >>> x = torch.randn(1000, 3)
+        >>> m, v = bn_stats(x) if available() else (x.mean(0), x.var(0, unbiased=False))
+        >>> bool(torch.allclose(v, x.var(0, unbiased=False), atol=1e-5))
+        True
+    """
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    r, c = rows.shape
+    s = torch.zeros(c, dtype=torch.float64)
+    sq = torch.zeros(c, dtype=torch.float64)
+    _check(lib.bn_stats(rows.data_ptr(), s.data_ptr(), sq.data_ptr(), r, c, _par(r * c)), "bn")
+    mean = s / r
+    var = (sq / r - mean * mean).clamp_(min=0.0)
+    _seconds[0] += time.perf_counter() - t0
+    return mean.float(), var.float()
+
+
+def silu_affine(rows: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
+    """``silu(rows * scale + shift)`` (per column), one pass; float32 (R, C) contiguous."""
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    r, c = rows.shape
+    out = torch.empty_like(rows)
+    sc, sh = scale.contiguous(), shift.contiguous()
+    lib.silu_affine(rows.data_ptr(), out.data_ptr(), sc.data_ptr(), sh.data_ptr(), r, c,
+                    _par(r * c))  # fmt: skip
+    _seconds[0] += time.perf_counter() - t0
+    return out
+
+
+def bn_silu_backward(
+    ga: Tensor, rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics, two passes.
+
+    Args:
+        ga: gradient of the activation, (R, C) float32 contiguous.
+        rows: the BN input, (R, C) float32 contiguous.
+        gamma: BN weight.
+        beta: BN bias.
+        mean: batch mean.
+        invstd: batch ``1 / sqrt(var + eps)``.
+    """
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    r, c = rows.shape
+    ga = ga.contiguous()
+    scale = (gamma * invstd).contiguous()
+    shift = (beta - mean * scale).contiguous()
+    mean_c, gamma_c, inv_c = mean.contiguous(), gamma.contiguous(), invstd.contiguous()
+    s1 = torch.zeros(c, dtype=torch.float64)
+    s2 = torch.zeros(c, dtype=torch.float64)
+    gz = torch.empty_like(rows)
+    rc = lib.bnsilu_backward(
+        ga.data_ptr(), rows.data_ptr(), scale.data_ptr(), shift.data_ptr(), mean_c.data_ptr(),
+        gamma_c.data_ptr(), inv_c.data_ptr(), gz.data_ptr(), s1.data_ptr(), s2.data_ptr(),
+        r, c, _par(r * c),
+    )  # fmt: skip
+    _check(rc, "bn_silu_backward")
+    _seconds[0] += time.perf_counter() - t0
+    return gz, (s2 * invstd.double()).to(gamma.dtype), s1.to(beta.dtype)
+
+
+SERIAL_MACS = 200_000
 """Below this many multiply-adds a gradient runs in the calling thread (no hand-off)."""
 
 
@@ -216,8 +518,7 @@ def dw_weight_grad(
     Raises:
         RuntimeError: when the native kernel is not :func:`available`.
     """
-    if not available() or _lib is None:
-        raise RuntimeError(f"native kernels not available: {_error or 'disabled'}")
+    lib = _lib_or_raise()
     t0 = time.perf_counter()
     n, width, h, w = x.shape
     ho, wo = g.shape[-2:]
@@ -225,25 +526,11 @@ def dw_weight_grad(
     c = hi - lo
     xc = x.permute(0, 2, 3, 1).contiguous()  # a view's storage when x is channels-last
     gc = g.permute(0, 2, 3, 1).contiguous()
-    rows = n * ho
-    work = rows * wo * c * k * k
-    parts = 1 if work < SERIAL_MACS else min(max(1, torch.get_num_threads()), rows)
-    accs = [torch.zeros(k * k, c, dtype=torch.float32) for _ in range(parts)]
-    fn = _lib.dw_wgrad_rows
-    bounds = [rows * t // parts for t in range(parts + 1)]
+    acc = torch.zeros(k * k, c, dtype=torch.float32)
     xp, gp = xc.data_ptr() + 4 * lo, gc.data_ptr() + 4 * lo
-
-    def run(t: int) -> None:
-        fn(xp, gp, accs[t].data_ptr(), n, h, w, c, width, ho, wo, k, s, p,
-           bounds[t], bounds[t + 1])  # fmt: skip
-
-    if parts == 1:
-        run(0)
-    else:
-        list(_threads().map(run, range(parts)))
-    acc = accs[0]
-    for a in accs[1:]:
-        acc += a
+    rc = lib.dw_wgrad(xp, gp, acc.data_ptr(), n, h, w, c, width, ho, wo, k, s, p,
+                      _par(n * ho * wo * c * k * k))  # fmt: skip
+    _check(rc, "dw_wgrad")
     out = acc.t().reshape(c, 1, k, k).contiguous()
     _seconds[0] += time.perf_counter() - t0
     return out
