@@ -11,7 +11,7 @@ timed ones):
   into classes (:data:`OP_CLASSES`): convolutions and matrix products (the arithmetic),
   batch-norm / SiLU / elementwise passes, copies, and the rest of the step's wall time
   (Python, autograd bookkeeping, and native kernels called outside aten, such as
-  :mod:`archtools.nn.kernels`, timed separately as ``native``).
+  :mod:`archtools.nn.kernels`, timed separately by kind as ``native_<kind>``).
 
 Example:
     >>> import torch
@@ -98,34 +98,35 @@ def live_peak_bytes(step: Callable[[], Any]) -> int:
 
 
 def op_breakdown(
-    step: Callable[[], Any], native: Callable[[], float] | None = None
+    step: Callable[[], Any], native: Callable[[], dict[str, float]] | None = None
 ) -> dict[str, float]:
     """Seconds of one ``step()`` by op class (profiler self times) and the rest of its wall time.
 
     Args:
         step: the training step.
-        native: returns the seconds spent so far in native (non-aten) kernels; its increase
-            over the step is reported as ``native`` and taken out of ``other``.
+        native: returns the seconds spent so far in native (non-aten) kernels, by kind; their
+            increase over the step is reported as ``native_<kind>`` and taken out of ``other``.
 
     Returns:
-        ``conv_gemm``, ``elementwise``, ``copies``, ``other_ops``, ``native``, ``other``
+        ``conv_gemm``, ``elementwise``, ``copies``, ``other_ops``, ``native_<kind>``, ``other``
         (wall time not inside any aten op: Python, autograd, thread hand-offs) and ``wall``.
     """
     from torch.profiler import ProfilerActivity, profile
 
-    before = native() if native is not None else 0.0
+    before = native() if native is not None else {}
     t0 = time.perf_counter()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         step()
     wall = time.perf_counter() - t0
-    nat = (native() - before) if native is not None else 0.0
+    after = native() if native is not None else {}
     out = {k: 0.0 for k in (*OP_CLASSES, "other_ops")}
     lookup = {name: cls for cls, names in OP_CLASSES.items() for name in names}
     for ev in prof.key_averages():
         if not ev.key.startswith("aten::"):
             continue
         out[lookup.get(ev.key, "other_ops")] += ev.self_cpu_time_total / 1e6
-    out["native"] = nat
+    for kind, seconds in after.items():
+        out[f"native_{kind}"] = seconds - before.get(kind, 0.0)
     out["other"] = max(0.0, wall - sum(out.values()))
     out["wall"] = wall
     return out

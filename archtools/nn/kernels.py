@@ -328,7 +328,7 @@ _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
 _error = ""
-_seconds = [0.0]
+_seconds = {"dw": 0.0, "bn": 0.0}
 
 
 def _cpu_flags() -> str:
@@ -404,9 +404,12 @@ def load_error() -> str:
     return _error
 
 
-def native_seconds() -> float:
-    """Wall seconds spent in the native kernels so far in this process (for profiles)."""
-    return _seconds[0]
+def native_seconds() -> dict[str, float]:
+    """Wall seconds spent so far in this process in the native kernels, by kind (profiles).
+
+    ``dw``: the depthwise weight gradient; ``bn``: the batch-norm + SiLU kernels.
+    """
+    return dict(_seconds)
 
 
 def _lib_or_raise() -> ctypes.CDLL:
@@ -444,7 +447,7 @@ def bn_stats(rows: Tensor) -> tuple[Tensor, Tensor]:
     _check(lib.bn_stats(rows.data_ptr(), s.data_ptr(), sq.data_ptr(), r, c, _par(r * c)), "bn")
     mean = s / r
     var = (sq / r - mean * mean).clamp_(min=0.0)
-    _seconds[0] += time.perf_counter() - t0
+    _seconds["bn"] += time.perf_counter() - t0
     return mean.float(), var.float()
 
 
@@ -457,7 +460,7 @@ def silu_affine(rows: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     sc, sh = scale.contiguous(), shift.contiguous()
     lib.silu_affine(rows.data_ptr(), out.data_ptr(), sc.data_ptr(), sh.data_ptr(), r, c,
                     _par(r * c))  # fmt: skip
-    _seconds[0] += time.perf_counter() - t0
+    _seconds["bn"] += time.perf_counter() - t0
     return out
 
 
@@ -490,7 +493,7 @@ def bn_silu_backward(
         r, c, _par(r * c),
     )  # fmt: skip
     _check(rc, "bn_silu_backward")
-    _seconds[0] += time.perf_counter() - t0
+    _seconds["bn"] += time.perf_counter() - t0
     return gz, (s2 * invstd.double()).to(gamma.dtype), s1.to(beta.dtype)
 
 
@@ -532,5 +535,5 @@ def dw_weight_grad(
                       _par(n * ho * wo * c * k * k))  # fmt: skip
     _check(rc, "dw_wgrad")
     out = acc.t().reshape(c, 1, k, k).contiguous()
-    _seconds[0] += time.perf_counter() - t0
+    _seconds["dw"] += time.perf_counter() - t0
     return out
