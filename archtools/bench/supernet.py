@@ -32,7 +32,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from archtools.io import atomic_write_text
 from archtools.space.candidates import CANDIDATE_NAMES, get_candidate
@@ -221,6 +221,32 @@ def _supernet_gmac(height: int, width: int, batch: int) -> float:
     return batch * space_costs(height, width, KEYPOINTS).supernet_flops / 1e9
 
 
+def expanded_gb(height: int, width: int, batch: int) -> float:
+    """GB (float32) of the raw conv outputs the lean path keeps per step: z1, c1, d_p, d_c.
+
+    Per layer, the 18 inverted-bottleneck candidates' Ghost-primary widths sum to
+    ``30 * cin`` channels; z1 and c1 are at the layer's input size, d_p and d_c at its output.
+
+    Example:
+        >>> round(expanded_gb(128, 128, 8), 2)
+        0.99
+    """
+    from archtools.space.candidates import CANDIDATE_NAMES, get_candidate, ghost_primary
+    from archtools.space.shapes import propagate
+
+    total = 0
+    for shape in propagate(height, width).layers:
+        cin = shape.layer.cin
+        half = sum(
+            ghost_primary(cin * cast(int, get_candidate(n).expansion))
+            for n in CANDIDATE_NAMES
+            if not get_candidate(n).is_skip
+        )
+        (hi, wi), (ho, wo) = shape.in_hw, shape.out_hw
+        total += batch * half * 2 * (hi * wi + ho * wo)
+    return total * 4 / 1e9
+
+
 def _run_child(args: dict[str, Any]) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "archtools.bench.supernet", "--child", json.dumps(args)]
     env = {**os.environ, "OMP_NUM_THREADS": str(args["threads"])}
@@ -285,6 +311,7 @@ def run_supernet_bench(
         "float32_floor": floor,
         **machine,
         "supernet_gmac_fwd": _supernet_gmac(height, width, batch),
+        "expanded_gb": expanded_gb(height, width, batch),
         "pruned_step_s": rows["pruned"]["step_s"],
         "survivors_step_s": sv,
         "pruned_ratio": rows["pruned"]["step_s"] / sv,
@@ -327,6 +354,9 @@ def _breakdown_lines(res: dict[str, Any]) -> list[str]:
         f"- the fast step's convolution and matrix-product kernels alone take {kernels:.2f} s "
         f"(profiled), {kernels / res['naive_step_s'] * 100:.0f}% of the naive step; "
         f"3x the naive step leaves {res['naive_step_s'] / 3:.2f} s for everything",
+        f"- the raw conv outputs the lean path keeps (z1, c1, d_p, d_c) hold "
+        f"{res.get('expanded_gb', 0.0):.2f} GB per step; one pass over them at the copy "
+        f"bandwidth above takes {res.get('expanded_gb', 0.0) / res['copy_gb_per_s']:.2f} s",
         "",
     ]
     return out
