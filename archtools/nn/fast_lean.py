@@ -45,7 +45,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -243,6 +243,16 @@ def _bn_act_back(
 class _SE:
     """Squeeze-Excite of the candidates from the pooled halves (small tensors, autograd)."""
 
+    _cache: ClassVar[dict[tuple[tuple[int, ...], str], _SE]] = {}
+
+    @classmethod
+    def of(cls, widths: Sequence[int], device: torch.device) -> _SE:
+        """The (cached) index tensors of one chunk's widths."""
+        key = (tuple(widths), str(device))
+        if key not in cls._cache:
+            cls._cache[key] = cls(widths, device)
+        return cls._cache[key]
+
     def __init__(self, widths: Sequence[int], device: torch.device) -> None:
         idx_p: list[int] = []
         idx_c: list[int] = []
@@ -303,7 +313,7 @@ class LeanExpand(torch.autograd.Function):
         ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps, spec.update)
         ap, ac = ap.view(n, ho * wo, big_p), ac.view(n, ho * wo, big_p)
         pp, pc = ap.mean(1), ac.mean(1)
-        se = _SE(spec.widths, z1.device)
+        se = _SE.of(spec.widths, z1.device)
         ep, ec = se(pp, pc, se_params, spec.reduced)
         exp_rows = ap.mul_(ep[:, None, :]).view(-1, big_p)
         exc_rows = ac.mul_(ec[:, None, :]).view(-1, big_p)
