@@ -251,10 +251,7 @@ def _chunk_tail(ch: _Chunk, z2: Tensor, w: Tensor, training: bool, update: bool)
 
 def _lean_ok(ch: _Chunk) -> bool:
     """Whether :class:`~archtools.nn.fast_lean.LeanExpand` covers the chunk (even widths)."""
-    return all(
-        b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width and b.mid == b.g1.cout
-        for b in ch.blocks
-    )
+    return all(b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width for b in ch.blocks)
 
 
 def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, update: bool = True) -> Tensor:

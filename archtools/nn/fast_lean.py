@@ -45,7 +45,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, cast
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -54,6 +54,7 @@ from torch import Tensor, nn
 from archtools.nn import kernels
 from archtools.nn.fast_ops import (
     CHANNELS_LAST,
+    bn_momentum,
     depthwise_weight_grad,
     from_rows,
     seg_linear,
@@ -119,50 +120,39 @@ def _bn_act(
     """``silu(BN(rows))`` with batch statistics; advances the parts' running statistics.
 
     On float32 with the native kernels (:mod:`archtools.nn.kernels`): one statistics pass
-    (float64 sums) and one fused normalise + SiLU pass, the running statistics advanced as
-    ``BatchNorm2d`` does (unbiased variance). Otherwise aten's batch-norm kernel updates
-    concatenated copies of the running statistics, written back to the modules' channels.
+    (float64 sums) and one fused normalise + SiLU pass; otherwise aten's batch-norm kernel
+    and a SiLU. Either way the running statistics then advance as ``BatchNorm2d.forward``
+    does (unbiased variance, :func:`~archtools.nn.fast_ops.bn_momentum`).
 
     Returns:
         (activation, batch mean, batch inverse standard deviation).
     """
-    first = parts[0].bn
-    tracked = first.num_batches_tracked
-    momentum = (
-        first.momentum
-        if first.momentum is not None
-        else 1.0 / (float(tracked) + 1.0 if tracked is not None else 1.0)
-    )
-    have = all(p.bn.running_mean is not None and p.bn.running_var is not None for p in parts)
     if _native(rows):
         mean, var = kernels.bn_stats(rows)
         invstd = torch.rsqrt(var + eps)
         scale = gamma * invstd
         act = kernels.silu_affine(rows, scale, beta - mean * scale)
-        if have and update:
-            count = rows.shape[0]
-            unbiased = var * (count / max(count - 1, 1))
-            off = 0
-            for p in parts:
-                k = p.hi - p.lo
-                rm_, rv_ = cast(Tensor, p.bn.running_mean), cast(Tensor, p.bn.running_var)
-                rm_[p.lo : p.hi].mul_(1.0 - momentum).add_(mean[off : off + k], alpha=momentum)
-                rv_[p.lo : p.hi].mul_(1.0 - momentum).add_(unbiased[off : off + k], alpha=momentum)
-                off += k
-        return act, mean, invstd
-    rm = rv = None
-    if have and update:
-        rm = torch.cat([cast(Tensor, p.bn.running_mean)[p.lo : p.hi] for p in parts])
-        rv = torch.cat([cast(Tensor, p.bn.running_var)[p.lo : p.hi] for p in parts])
-    pre, mean, invstd = _aten.native_batch_norm(rows, gamma, beta, rm, rv, True, momentum, eps)
-    if rm is not None and rv is not None:
-        off = 0
-        for p in parts:
-            k = p.hi - p.lo
-            cast(Tensor, p.bn.running_mean)[p.lo : p.hi].copy_(rm[off : off + k])
-            cast(Tensor, p.bn.running_var)[p.lo : p.hi].copy_(rv[off : off + k])
-            off += k
-    return F.silu(pre, inplace=True), mean, invstd
+    else:
+        pre, mean, invstd = _aten.native_batch_norm(rows, gamma, beta, None, None, True, 0.0, eps)
+        var = invstd.pow(-2) - eps
+        act = F.silu(pre, inplace=True)
+    if update:
+        _advance_running(parts, mean, var, rows.shape[0])
+    return act, mean, invstd
+
+
+def _advance_running(parts: Sequence[BNPart], mean: Tensor, var: Tensor, count: int) -> None:
+    """Advance each part's running statistics by the batch ``mean`` and biased ``var``."""
+    momentum = bn_momentum(parts[0].bn)
+    unbiased = var * (count / max(count - 1, 1))
+    off = 0
+    for p in parts:
+        k = p.hi - p.lo
+        rm, rv = p.bn.running_mean, p.bn.running_var
+        if rm is not None and rv is not None:
+            rm[p.lo : p.hi].mul_(1.0 - momentum).add_(mean[off : off + k], alpha=momentum)
+            rv[p.lo : p.hi].mul_(1.0 - momentum).add_(unbiased[off : off + k], alpha=momentum)
+        off += k
 
 
 def _dw(x4: Tensor, w: Tensor, stride: int) -> Tensor:

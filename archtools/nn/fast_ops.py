@@ -82,6 +82,21 @@ def conv1x1(x: Tensor, weight: Tensor) -> Tensor:
     return from_rows(F.linear(to_rows(x), weight.flatten(1)), n, h, w)
 
 
+def bn_momentum(bn: nn.BatchNorm2d) -> float:
+    """The running-statistics factor of ``bn``'s next training forward (as ``BatchNorm2d``).
+
+    ``momentum``, or the cumulative average ``1 / (num_batches_tracked + 1)`` when it is None.
+
+    Example:
+        >>> bn_momentum(nn.BatchNorm2d(4)), bn_momentum(nn.BatchNorm2d(4, momentum=None))
+        (0.1, 1.0)
+    """
+    if bn.momentum is not None:
+        return float(bn.momentum)
+    tracked = bn.num_batches_tracked
+    return 1.0 / (float(tracked) + 1.0 if tracked is not None else 1.0)
+
+
 def batch_norm_cat(
     z: Tensor,
     bns: Sequence[nn.BatchNorm2d],
@@ -107,14 +122,7 @@ def batch_norm_cat(
     bias = torch.cat([b.bias for b in bns])
     mean = torch.cat([b.running_mean for b in bns if b.running_mean is not None])
     var = torch.cat([b.running_var for b in bns if b.running_var is not None])
-    momentum = 0.0
-    if training and update_stats:
-        tracked = first.num_batches_tracked
-        momentum = (
-            first.momentum
-            if first.momentum is not None
-            else 1.0 / (float(tracked) + 1.0 if tracked is not None else 1.0)
-        )
+    momentum = bn_momentum(first) if training and update_stats else 0.0
     y = F.batch_norm(z, mean, var, weight, bias, training, momentum, first.eps)
     if training and update_stats:
         sizes = [b.num_features for b in bns]
