@@ -27,6 +27,11 @@ from archtools.errors import ArchtoolsError
 OUT_HELP = "Run directory to write (config.yaml, traces, checkpoints, final spec, run.json)."
 CONFIG_HELP = "YAML or JSON config file; the flags override it."
 SET_HELP = "Override any config key: KEY=VALUE (repeatable; VALUE parsed as YAML)."
+# options that `search` and `train` share
+CONFIG_OPTION = typer.Option(None, "--config", "-c", help=CONFIG_HELP)
+RESUME_OPTION = typer.Option(False, "--resume", help="Continue from checkpoints/last.pt.")
+SET_OPTION = typer.Option(None, "--set", help=SET_HELP)
+PROGRESS_OPTION = typer.Option(None, "--progress/--no-progress", help="Progress bar.")
 
 
 def _resolution(text: str | None) -> tuple[int, int] | None:
@@ -95,7 +100,7 @@ def register(app: typer.Typer) -> None:
     @app.command("search")
     def search(
         out: Path = typer.Option(..., "--out", "-o", help=OUT_HELP),
-        config: Path | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+        config: Path | None = CONFIG_OPTION,
         gate: str | None = typer.Option(
             None, "--gate", help="polarized (FPG-NAS), softmax (DARTS) or sigmoid (DNAL)."
         ),
@@ -119,11 +124,9 @@ def register(app: typer.Typer) -> None:
         impl: str | None = typer.Option(
             None, "--impl", help="Supernet layers: fast (default, fused) or naive."
         ),
-        resume: bool = typer.Option(False, "--resume", help="Continue from checkpoints/last.pt."),
-        sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
-        progress: bool | None = typer.Option(
-            None, "--progress/--no-progress", help="Progress bar."
-        ),
+        resume: bool = RESUME_OPTION,
+        sets: list[str] | None = SET_OPTION,
+        progress: bool | None = PROGRESS_OPTION,
         fmt: Format = FORMAT_OPTION,
     ) -> None:
         """Search the gated supernet on synthetic (or folder) data; write the run directory."""
@@ -166,7 +169,7 @@ def register(app: typer.Typer) -> None:
     def train(
         spec_path: Path = typer.Argument(..., metavar="SPEC", help="Spec JSON of the network."),
         out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt at the end)."),
-        config: Path | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+        config: Path | None = CONFIG_OPTION,
         resolution: str | None = typer.Option(
             None, "--resolution", help="Input HxW (default: the spec's)."
         ),
@@ -174,11 +177,9 @@ def register(app: typer.Typer) -> None:
         epochs: int | None = typer.Option(None, "--epochs", help="Epochs (instead of steps)."),
         batch_size: int | None = typer.Option(None, "--batch-size", help="Batch per process."),
         seed: int | None = typer.Option(None, "--seed", help="Seed."),
-        resume: bool = typer.Option(False, "--resume", help="Continue from checkpoints/last.pt."),
-        sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
-        progress: bool | None = typer.Option(
-            None, "--progress/--no-progress", help="Progress bar."
-        ),
+        resume: bool = RESUME_OPTION,
+        sets: list[str] | None = SET_OPTION,
+        progress: bool | None = PROGRESS_OPTION,
         fmt: Format = FORMAT_OPTION,
     ) -> None:
         """Train the discrete network of SPEC on the search's data; write model.pt."""
