@@ -10,12 +10,12 @@ every layer's weights sum to 1 at every step, and can be forced with ``mode="arg
 the trainer) applies it to any stack of weights, (..., 16, 19), so the FLOPs curve of a whole
 trace and the threshold sweep use the same code as :func:`discretize`.
 
-Example:
+Example (two logged steps at once; in the second every weight is below the threshold, so
+each layer keeps its largest):
     >>> import numpy as np
-    >>> w = np.zeros((16, 19)); w[:, 3] = 0.7; w[:, 5] = 0.2; w[0, 3] = 0.1
-    >>> sel = select(w, 0.5, "threshold")
-    >>> int(sel[1].sum()), bool(sel[1, 3]), bool(sel[0, 5])  # layer 0 was empty: keeps its max
-    (1, True, True)
+    >>> w = np.zeros((2, 16, 19)); w[0, :, 3:5] = 0.7; w[1, :, 3] = 0.3; w[1, :, 4] = 0.2
+    >>> select(w, check_threshold(0.5), "threshold").sum(axis=(1, 2)).tolist()
+    [32, 16]
 """
 
 from __future__ import annotations
