@@ -132,20 +132,53 @@ def test_lean_backward_float64_equals_naive(layer: int) -> None:
     assert tracked == {1}
 
 
-def test_lean_recomputed_in_pieces_equals_naive() -> None:
-    """Chunks above ``checkpoint_mb`` are recomputed in pieces; statistics still advance once."""
+def _saved_bytes(mod: nn.Module, x: Tensor, w: Tensor) -> int:
+    """Bytes the autograd graph of ``mod(x, w)`` keeps for its backward pass."""
+    total = [0]
+
+    def pack(t: Tensor) -> Tensor:
+        total[0] += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        mod(x, w)
+    return total[0]
+
+
+def test_lean_recompute_equals_naive_and_keeps_less() -> None:
+    """Chunks above ``checkpoint_mb`` keep only z1 and recompute their depthwise convs."""
     names = ["k3_e1_g3", "k3_e3_g5", "k3_e6_g3", "k7_e3_g5", "k7_e1_g3", "skip"]
-    naive, lean = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0, split_mb=0.05)
-    naive.double()
-    lean.double()
+    naive, lean = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0)
+    _, keep = _pair(1, names, checkpoint="lean")
+    for m in (naive, lean, keep):
+        m.double()
     x = torch.randn(2, 16, 10, 10, dtype=torch.float64)
-    cut = [len(lean._pieces(ch, x)) for ch in lean.chunks()]
-    assert max(cut) > 1  # the split really happened
     alpha = torch.rand(len(names), dtype=torch.float64) + 0.5
     y0, g0 = _step(naive, x, alpha, lambda a: a)
     y1, g1 = _step(lean, x, alpha, lambda a: a)
     _close([y0, *g0], [y1, *g1], rtol=1e-10, atol=1e-11)
-    _buffers_close(naive, lean)
+    _buffers_close(naive, lean)  # statistics advanced once: the recompute leaves them alone
+    w = alpha.detach()
+    assert _saved_bytes(lean, x, w) < 0.75 * _saved_bytes(keep, x, w)
+
+
+def test_lean_fused_projection_equals_aten_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """float32: SE + projection in the native kernels against the same step through aten."""
+    from archtools.nn import fast_lean, kernels
+
+    if not kernels.available():
+        pytest.skip(f"native kernels not available: {kernels.load_error()}")
+    names = ["k3_e1_g3", "k3_e3_g5", "k3_e6_g3", "k5_e6_g5", "k7_e3_g3", "k7_e6_g5"]
+    _, fused = _pair(0, names, checkpoint="lean")
+    unfused = copy.deepcopy(fused)
+    x = torch.randn(2, 32, 16, 16)
+    alpha = torch.rand(len(names)) + 0.5
+    assert fused.chunks()[0].blocks[0].g2.width <= fast_lean.FUSED_Q  # fused here
+    y0, g0 = _step(fused, x, alpha, lambda a: a)
+    monkeypatch.setattr(fast_lean, "FUSED_Q", 0)
+    y1, g1 = _step(unfused, x, alpha, lambda a: a)
+    _close([y0, *g0], [y1, *g1], rtol=1e-4, atol=1e-5)  # float32 summation orders differ
+    _buffers_close(fused, unfused)
 
 
 @pytest.mark.parametrize(

@@ -100,3 +100,46 @@ def test_batch_norm_silu_kernels_match_autograd(rows: int, cols: int) -> None:
     want = torch.autograd.grad(ref, [zz, gg, bb], ga.double())
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g.double(), w, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize(("n", "hw"), [(3, 7), (4, 1024)])  # serial; split in threads
+def test_fused_projection_kernels_match_autograd(n: int, hw: int) -> None:
+    """SE-scaled narrow projection, its backward and the fused BN + SiLU backward."""
+    gen = torch.Generator().manual_seed(hw)
+    widths, q = [16, 48, 5, 40], 8  # a candidate narrower than the 16-wide dot blocks
+    c, rows = sum(widths), n * hw
+    ends = torch.tensor(widths).cumsum(0)
+    segs = list(zip([0, *ends[:-1].tolist()], ends.tolist(), strict=True))
+    z = torch.randn(rows, c, generator=gen) * 2 + 1.0
+    gamma, beta = torch.rand(c, generator=gen) + 0.5, torch.randn(c, generator=gen)
+    mult, weight = torch.rand(n, c, generator=gen), torch.randn(q, c, generator=gen)
+    gz2, gpool = torch.randn(rows, len(widths) * q, generator=gen), torch.randn(n, c, generator=gen)
+    mean, var = kernels.bn_stats(z)
+    invstd = torch.rsqrt(var + 1e-5)
+    scale = gamma * invstd
+    shift = beta - mean * scale
+    # the reference in float64 autograd: a = silu(BN(z)), z2 per segment, pooled mean
+    zz, gg, bb = (t.double().requires_grad_() for t in (z, gamma, beta))
+    a = torch.nn.functional.silu(torch.nn.functional.batch_norm(zz, None, None, gg, bb, True))
+    excited = a * mult.double().repeat_interleave(hw, 0)
+    z2 = torch.cat([excited[:, lo:hi] @ weight.double()[:, lo:hi].t() for lo, hi in segs], 1)
+    pooled = a.view(n, hw, c).mean(1)
+    torch.testing.assert_close(
+        kernels.silu_pool(z, scale, shift, n).double(), pooled.detach(), rtol=1e-5, atol=1e-5
+    )
+    got = kernels.proj_forward(z, scale, shift, mult, weight, ends)
+    torch.testing.assert_close(got.double(), z2.detach(), rtol=1e-4, atol=1e-4)
+    twice = kernels.proj_forward(z, scale, shift, mult, weight, ends, out=got.clone())
+    torch.testing.assert_close(twice, 2 * got, rtol=1e-6, atol=1e-6)
+    prods = kernels.proj_backward(z, scale, shift, gz2, ends, n)  # (n, q, c)
+    for i, (lo, hi) in enumerate(segs):
+        g = gz2.double()[:, i * q : (i + 1) * q].view(n, hw, q)
+        want = torch.einsum("nro,nrc->noc", g, a.detach()[:, lo:hi].reshape(n, hw, hi - lo))
+        torch.testing.assert_close(prods[:, :, lo:hi].double(), want, rtol=1e-4, atol=1e-3)
+    loss = (z2 * gz2.double()).sum() + (pooled * gpool.double()).sum()
+    want_z, want_g, want_b = torch.autograd.grad(loss, [zz, gg, bb])
+    proj = (gz2, weight, ends, mult, gpool / hw)
+    gz, g_gamma, g_beta = kernels.bn_silu_backward(None, z, gamma, beta, mean, invstd, proj)
+    torch.testing.assert_close(gz.double(), want_z, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(g_gamma.double(), want_g, rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(g_beta.double(), want_b, rtol=1e-4, atol=1e-3)

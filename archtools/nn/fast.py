@@ -21,16 +21,18 @@ K = 3). What a training step keeps for its backward pass is set by ``checkpoint`
 
 - ``"lean"`` (the default; CPU training steps): each chunk is one
   :class:`~archtools.nn.fast_lean.LeanExpand` with a hand-written backward that keeps only
-  the raw outputs of its convolutions and recomputes each BN + SiLU from them (no
-  convolution or matrix product runs twice, no copy of the expansion is made). A chunk
-  whose expanded tensor exceeds ``checkpoint_mb`` (default 16 MiB: the 64x64 layers 0 and 1
-  at 128x128 input) is in addition recomputed in the backward pass, in pieces of at most
-  ``split_mb`` (default 4 MiB) of consecutive candidates, so that it holds one piece's
-  tensors at a time. On other devices (and for odd widths, which ``fpgnas-v1`` does not
-  have) ``"lean"`` trains as ``"all"``.
+  the raw outputs of its convolutions and recomputes each BN + SiLU from them (no matrix
+  product runs twice, no copy of the expansion is made). A chunk whose expanded tensor
+  exceeds ``checkpoint_mb`` (default 16 MiB: the 64x64 layers 0 and 1 at 128x128 input)
+  keeps only its expansion's 1x1 output; its backward recomputes the three depthwise convs
+  from it (a quarter of the memory for about a tenth of the chunk's step time, where a
+  whole recomputation of the chunk would cost its forward again). On other devices (and
+  for odd widths, which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
 - ``"all"``: every chunk under activation checkpointing of the autograd path (only its
-  input is kept; its forward is recomputed), in pieces as above; ``"auto"``: only chunks
-  above ``checkpoint_mb``; ``"none"``: plain autograd.
+  input is kept; its forward is recomputed), a chunk whose expanded tensor exceeds
+  ``split_mb`` (default 4 MiB) in pieces of consecutive candidates, so that the backward
+  pass holds one piece's tensors at a time; ``"auto"``: only chunks above
+  ``checkpoint_mb``; ``"none"``: plain autograd.
 
 A recomputation leaves the batch-norm running statistics alone, so they advance exactly
 once per step, as in the naive layer. Evaluation, and steps without gradients, take the
@@ -254,11 +256,12 @@ def _lean_ok(ch: _Chunk) -> bool:
     return all(b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width for b in ch.blocks)
 
 
-def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, update: bool = True) -> Tensor:
+def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = False) -> Tensor:
     """:func:`_chunk_forward` in training, through the lean hand-written backward.
 
     The candidates are taken in the order of their Ghost cheap kernel, so that each cheap
-    kernel is one channel range of the (zero-padded) cheap conv.
+    kernel is one channel range of the (zero-padded) cheap conv. ``recompute``: keep only
+    the expansion's 1x1 output; the backward recomputes the depthwise convs from it.
     """
     order = sorted(range(len(ch.blocks)), key=lambda i: ch.blocks[i].g1.kernel)
     if order != list(range(len(ch.blocks))):
@@ -310,16 +313,16 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, update: bool = True) -
         cheap_groups=tuple((end, kk) for kk, end in ends.items()),
         stride=int(blocks[0].dw.stride[0]),
         eps=float(blocks[0].dw_bn.eps),
-        update=update,
         groups=(
             tuple(BNPart(b, 0, wi) for b, wi in zip(bn1, widths, strict=True)),
             tuple(BNPart(b, 0, wi) for b, wi in zip(bnc, widths, strict=True)),
             tuple(BNPart(b, 0, wi) for b, wi in zip(bnd, widths, strict=True)),
             tuple(BNPart(b, wi, 2 * wi) for b, wi in zip(bnd, widths, strict=True)),
         ),
+        recompute=recompute,
     )
     z2 = cast(Tensor, LeanExpand.apply(spec, z1, *params))
-    return _chunk_tail(ch, z2, w, True, update)
+    return _chunk_tail(ch, z2, w, True, True)
 
 
 class FastMixedLayer(MixedLayer):
@@ -331,7 +334,8 @@ class FastMixedLayer(MixedLayer):
         checkpoint: ``all`` (every chunk), ``auto`` (chunks whose expanded tensor exceeds
             ``checkpoint_mb``) or ``none``.
         checkpoint_mb: threshold of ``auto`` in MiB.
-        split_mb: checkpointed chunks above this many MiB of expansion run in pieces.
+        split_mb: under ``all`` and ``auto``, checkpointed chunks above this many MiB of
+            expansion run in pieces.
 
     Attributes:
         active: one bool per held block (canonical order); False = left the computation.
@@ -438,30 +442,26 @@ class FastMixedLayer(MixedLayer):
             cpu = x.device.type == "cpu" and x.shape[0] * x.shape[-2] * x.shape[-1] > 1
             if not (cpu and _lean_ok(ch)):  # elsewhere "lean" trains as "all"
                 return self._run_pieces(ch, x, w)
-            if self._mib(ch.mid_total, x) <= self.checkpoint_mb:
-                return _lean_chunk_forward(ch, x, w)
-            return self._run_pieces(ch, x, w, lean=True)
+            return _lean_chunk_forward(ch, x, w, self._mib(ch.mid_total, x) > self.checkpoint_mb)
         if not self._wants_checkpoint(ch, x):
             return _chunk_forward(ch, x, w, self.training, True)
         return self._run_pieces(ch, x, w)
 
-    def _run_pieces(self, ch: _Chunk, x: Tensor, w: Tensor, lean: bool = False) -> Tensor:
+    def _run_pieces(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
         out: Tensor | None = None
         for local, piece in self._pieces(ch, x):
             wp = w[local] if len(local) < len(ch.blocks) else w
-            y = self._checkpointed(piece, x, wp, lean)
+            y = self._checkpointed(piece, x, wp)
             out = y if out is None else out + y
         assert out is not None
         return out
 
-    def _checkpointed(self, ch: _Chunk, x: Tensor, w: Tensor, lean: bool = False) -> Tensor:
+    def _checkpointed(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
         training = self.training
         calls = [0]
 
         def run(xx: Tensor, ww: Tensor) -> Tensor:
             calls[0] += 1  # the first call is the forward; later ones recompute it
-            if lean:
-                return _lean_chunk_forward(ch, xx, ww, calls[0] == 1)
             return _chunk_forward(ch, xx, ww, training, calls[0] == 1)
 
         out = torch_checkpoint(run, x, w, use_reentrant=False, preserve_rng_state=False)

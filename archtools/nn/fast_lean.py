@@ -87,8 +87,9 @@ class LeanSpec:
             candidates are ordered by cheap kernel, so each kernel is one range).
         stride: stride of the main depthwise conv.
         eps: batch-norm epsilon.
-        update: advance the BN running statistics (False for a recomputation).
         groups: BN parts of the four normalised tensors (``z1``, ``c1``, ``d_p``, ``d_c``).
+        recompute: keep only ``z1`` (and the batch statistics) for the backward pass, which
+            recomputes ``c1``, ``d_p`` and ``d_c`` (three depthwise convs) from it.
     """
 
     widths: tuple[int, ...]
@@ -99,8 +100,8 @@ class LeanSpec:
     cheap_groups: tuple[tuple[int, int], ...]
     stride: int
     eps: float
-    update: bool
     groups: tuple[tuple[BNPart, ...], ...]
+    recompute: bool = False
 
 
 def _pre(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
@@ -115,30 +116,37 @@ def _bn_act(
     beta: Tensor,
     parts: Sequence[BNPart],
     eps: float,
-    update: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """``silu(BN(rows))`` with batch statistics; advances the parts' running statistics.
 
     On float32 with the native kernels (:mod:`archtools.nn.kernels`): one statistics pass
-    (float64 sums) and one fused normalise + SiLU pass; otherwise aten's batch-norm kernel
-    and a SiLU. Either way the running statistics then advance as ``BatchNorm2d.forward``
-    does (unbiased variance, :func:`~archtools.nn.fast_ops.bn_momentum`).
+    (:func:`_native_stats`) and one fused normalise + SiLU pass; otherwise aten's batch-norm
+    kernel and a SiLU. Either way the running statistics then advance as
+    ``BatchNorm2d.forward`` does (unbiased variance, :func:`~archtools.nn.fast_ops.bn_momentum`).
 
     Returns:
         (activation, batch mean, batch inverse standard deviation).
     """
     if _native(rows):
-        mean, var = kernels.bn_stats(rows)
-        invstd = torch.rsqrt(var + eps)
+        mean, invstd = _native_stats(rows, parts, eps)
         scale = gamma * invstd
-        act = kernels.silu_affine(rows, scale, beta - mean * scale)
-    else:
-        pre, mean, invstd = _aten.native_batch_norm(rows, gamma, beta, None, None, True, 0.0, eps)
-        var = invstd.pow(-2) - eps
-        act = F.silu(pre, inplace=True)
-    if update:
-        _advance_running(parts, mean, var, rows.shape[0])
-    return act, mean, invstd
+        return kernels.silu_affine(rows, scale, beta - mean * scale), mean, invstd
+    pre, mean, invstd = _aten.native_batch_norm(rows, gamma, beta, None, None, True, 0.0, eps)
+    _advance_running(parts, mean, invstd.pow(-2) - eps, rows.shape[0])
+    return F.silu(pre, inplace=True), mean, invstd
+
+
+def _native_stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, Tensor]:
+    """Batch (mean, inverse std) of float32 ``rows`` (native kernel); advances the running ones."""
+    mean, var = kernels.bn_stats(rows)
+    _advance_running(parts, mean, var, rows.shape[0])
+    return mean, torch.rsqrt(var + eps)
+
+
+def _affine(gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> tuple[Tensor, Tensor]:
+    """(scale, shift) of a batch norm with the given statistics."""
+    scale = gamma * invstd
+    return scale, beta - mean * scale
 
 
 def _advance_running(parts: Sequence[BNPart], mean: Tensor, var: Tensor, count: int) -> None:
@@ -205,10 +213,10 @@ def _native(rows: Tensor) -> bool:
 
 def _act(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
     """``silu(BN(rows))`` from given batch statistics (the backward's recompute)."""
-    scale = gamma * invstd
+    scale, shift = _affine(gamma, beta, mean, invstd)
     if _native(rows):
-        return kernels.silu_affine(rows, scale, beta - mean * scale)
-    return F.silu(torch.addcmul(beta - mean * scale, rows, scale))
+        return kernels.silu_affine(rows, scale, shift)
+    return F.silu(torch.addcmul(shift, rows, scale))
 
 
 def _bn_act_back(
@@ -228,6 +236,119 @@ def _bn_act_back(
         gy, rows, gamma, None, None, mean, invstd, True, eps, [True, True, True]
     )
     return gz, gg, gb
+
+
+Half = tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
+"""One half (primary or cheap) of a chunk's main depthwise output: raw rows, gamma, beta,
+batch mean, batch inverse std."""
+HalfGrads = tuple[Tensor, Tensor, Tensor]
+"""Gradients of a half: rows, gamma, beta."""
+FUSED_Q = 20
+"""Projections with at most this many Ghost-primary outputs per candidate (``fpgnas-v1``
+layers 0-3, the large ones) run Squeeze-Excite scaling, projection and their backward in the
+native kernels (:func:`~archtools.nn.kernels.proj_forward`): the activations of the main
+depthwise BN + SiLU are recomputed on the fly and never stored. Wider ones are compute-bound
+products that MKL serves better."""
+
+
+def _fused(spec: LeanSpec, rows: Tensor) -> bool:
+    """Whether the chunk's SE + projection run in the native kernels."""
+    return spec.q <= FUSED_Q and _native(rows)
+
+
+def _halves(widths: Sequence[int], w2: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
+    """Projection weights (q, P) of the primary and the cheap half, candidates side by side."""
+    prim = torch.cat([w[:, :wi] for w, wi in zip(w2, widths, strict=True)], dim=1)
+    cheap = torch.cat([w[:, wi:] for w, wi in zip(w2, widths, strict=True)], dim=1)
+    return prim, cheap
+
+
+def _fused_back(
+    spec: LeanSpec,
+    se: _SE,
+    gz2r: Tensor,
+    halves: tuple[Half, Half],
+    w2: Sequence[Tensor],
+    se_out: tuple[Tensor, Tensor],
+    se_in: tuple[Tensor, Tensor, list[Tensor]],
+    n: int,
+) -> tuple[list[Tensor], HalfGrads, HalfGrads, Sequence[Tensor]]:
+    """Backward of SE, projection and the halves' BN + SiLU in the native kernels.
+
+    Per half, :func:`~archtools.nn.kernels.proj_backward` gives the per-sample products
+    ``T[n, o, c]`` of the output gradient and the activation; the projection's weight
+    gradient is ``sum_n e[n, c] T[n, o, c]`` and the SE factor's ``sum_o W[o, c] T[n, o, c]``;
+    then one fused BN + SiLU backward computes the activation's gradient on the fly.
+
+    Returns:
+        (projection weight gradients per candidate, primary half's, cheap half's, SE's).
+    """
+    weights = _halves(spec.widths, w2)
+    affs = [_affine(g, b, m, i) for _, g, b, m, i in halves]
+    prods = [
+        kernels.proj_backward(h[0], *aff, gz2r, se.ends, n)
+        for h, aff in zip(halves, affs, strict=True)
+    ]
+    e_d = [e.detach() for e in se_out]
+    g_e = [(t * w).sum(1) for t, w in zip(prods, weights, strict=True)]
+    g_w = [(t * e[:, None, :]).sum(0) for t, e in zip(prods, e_d, strict=True)]
+    ppg, pcg, sep = se_in
+    grads = torch.autograd.grad(list(se_out), [ppg, pcg, *sep], g_e)
+    hw = gz2r.shape[0] // n
+    out = [
+        kernels.bn_silu_backward(
+            None, rows, gamma, beta, mean, invstd, proj=(gz2r, w, se.ends, e, gpool / hw)
+        )
+        for (rows, gamma, beta, mean, invstd), w, e, gpool in zip(
+            halves, weights, e_d, grads[:2], strict=True
+        )
+    ]  # fmt: skip
+    g_w2, lo = [], 0
+    for hi in se.ends.tolist():
+        g_w2.append(torch.cat([g_w[0][:, lo:hi], g_w[1][:, lo:hi]], dim=1))
+        lo = hi
+    return g_w2, out[0], out[1], grads[2:]
+
+
+def _unfused_back(
+    spec: LeanSpec,
+    se: _SE,
+    gz2r: Tensor,
+    halves: tuple[Half, Half],
+    w2: Sequence[Tensor],
+    se_out: tuple[Tensor, Tensor],
+    se_in: tuple[Tensor, Tensor, list[Tensor]],
+    n: int,
+) -> tuple[list[Tensor], HalfGrads, HalfGrads, Sequence[Tensor]]:
+    """:func:`_fused_back` with aten ops: activations recomputed, one GEMM per candidate."""
+    rows_p = halves[0][0]
+    big_p, hw = rows_p.shape[1], rows_p.shape[0] // n
+    acts = [_act(*h).view(n, hw, big_p) for h in halves]
+    e_d = [e.detach() for e in se_out]
+    excited = [(a * e[:, None, :]).view(-1, big_p) for a, e in zip(acts, e_d, strict=True)]
+    g_w2: list[Tensor] = []
+    blocks: list[list[Tensor]] = [[], []]
+    off = 0
+    for i, (wi, w2i) in enumerate(zip(spec.widths, w2, strict=True)):
+        seg = slice(off, off + wi)
+        gi = gz2r[:, i * spec.q : (i + 1) * spec.q]
+        g_w2.append(torch.cat([gi.t() @ x[:, seg] for x in excited], dim=1))
+        blocks[0].append(gi @ w2i[:, :wi])
+        blocks[1].append(gi @ w2i[:, wi:])
+        off += wi
+    del excited
+    g_x = [torch.cat(b, dim=1).view(n, hw, big_p) for b in blocks]
+    del blocks
+    g_e = [(g * a).sum(1) for g, a in zip(g_x, acts, strict=True)]
+    del acts
+    ppg, pcg, sep = se_in
+    grads = torch.autograd.grad(list(se_out), [ppg, pcg, *sep], g_e)
+    out = []
+    for g, e, gpool, h in zip(g_x, e_d, grads[:2], halves, strict=True):
+        g_a = g.mul_(e[:, None, :]).add_(gpool[:, None, :] / hw).view(-1, big_p)
+        out.append(_bn_act_back(g_a, *h, spec.eps))
+        del g_a
+    return g_w2, out[0], out[1], grads[2:]
 
 
 class _SE:
@@ -258,6 +379,7 @@ class _SE:
         self.idx_p = torch.tensor(idx_p, device=device)
         self.idx_c = torch.tensor(idx_c, device=device)
         self.cat_order = torch.tensor(cat_order, device=device)
+        self.ends = torch.tensor(widths).cumsum(0)  # the candidates' column ends in a half
 
     def __call__(
         self, pp: Tensor, pc: Tensor, params: Sequence[Tensor], reduced: Sequence[int]
@@ -289,50 +411,70 @@ class LeanExpand(torch.autograd.Function):
         s, eps = spec.stride, spec.eps
         z1r = to_rows(z1.contiguous(memory_format=CHANNELS_LAST))
         groups = spec.groups
-        prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps, spec.update)
+        prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps)
         prim4 = from_rows(prim, n, h, w)
         c1 = _dw(prim4, wc, 1)
         c1r = to_rows(c1)
-        cheap, mc, ic = _bn_act(c1r, gc, bc, groups[1], eps, spec.update)
+        cheap, mc, ic = _bn_act(c1r, gc, bc, groups[1], eps)
         dp = _dw(prim4, wdp, s)
         dc = _dw(from_rows(cheap, n, h, w), wdc, s)
         del prim, prim4, cheap
         ho, wo = dp.shape[-2:]
         dpr, dcr = to_rows(dp), to_rows(dc)
-        ap, mdp, idp = _bn_act(dpr, gdp, bdp, groups[2], eps, spec.update)
-        ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps, spec.update)
-        ap, ac = ap.view(n, ho * wo, big_p), ac.view(n, ho * wo, big_p)
-        pp, pc = ap.mean(1), ac.mean(1)
         se = _SE.of(spec.widths, z1.device)
-        ep, ec = se(pp, pc, se_params, spec.reduced)
-        exp_rows = ap.mul_(ep[:, None, :]).view(-1, big_p)
-        exc_rows = ac.mul_(ec[:, None, :]).view(-1, big_p)
-        blocks, off = [], 0
-        for wi, w2i in zip(spec.widths, w2, strict=True):
-            seg = slice(off, off + wi)
-            b = torch.mm(exp_rows[:, seg], w2i[:, :wi].t())
-            blocks.append(b.addmm_(exc_rows[:, seg], w2i[:, wi:].t()))
-            off += wi
-        z2 = torch.cat(blocks, dim=1)
+        if _fused(spec, dpr):  # SE scale and projection in the kernels: a_p, a_c never stored
+            mdp, idp = _native_stats(dpr, groups[2], eps)
+            mdc, idc = _native_stats(dcr, groups[3], eps)
+            aff_p, aff_c = _affine(gdp, bdp, mdp, idp), _affine(gdc, bdc, mdc, idc)
+            pp, pc = kernels.silu_pool(dpr, *aff_p, n), kernels.silu_pool(dcr, *aff_c, n)
+            ep, ec = se(pp, pc, se_params, spec.reduced)
+            w_p, w_c = _halves(spec.widths, w2)
+            z2 = kernels.proj_forward(dpr, *aff_p, ep, w_p, se.ends)
+            kernels.proj_forward(dcr, *aff_c, ec, w_c, se.ends, out=z2)
+        else:
+            ap, mdp, idp = _bn_act(dpr, gdp, bdp, groups[2], eps)
+            ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps)
+            ap, ac = ap.view(n, ho * wo, big_p), ac.view(n, ho * wo, big_p)
+            pp, pc = ap.mean(1), ac.mean(1)
+            ep, ec = se(pp, pc, se_params, spec.reduced)
+            exp_rows = ap.mul_(ep[:, None, :]).view(-1, big_p)
+            exc_rows = ac.mul_(ec[:, None, :]).view(-1, big_p)
+            blocks, off = [], 0
+            for wi, w2i in zip(spec.widths, w2, strict=True):
+                seg = slice(off, off + wi)
+                b = torch.mm(exp_rows[:, seg], w2i[:, :wi].t())
+                blocks.append(b.addmm_(exc_rows[:, seg], w2i[:, wi:].t()))
+                off += wi
+            z2 = torch.cat(blocks, dim=1)
         for bn in {id(p.bn): p.bn for g in spec.groups for p in g}.values():
-            if spec.update and bn.num_batches_tracked is not None:
+            if bn.num_batches_tracked is not None:
                 bn.num_batches_tracked.add_(1)
         ctx.spec, ctx.shape, ctx.se = spec, (n, big_p, h, w, ho, wo), se
-        ctx.save_for_backward(
-            z1r, c1r, dpr, dcr, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, *params
-        )  # fmt: skip
+        kept = (z1r,) if spec.recompute else (z1r, c1r, dpr, dcr)
+        ctx.save_for_backward(*kept, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, *params)
         return from_rows(z2, n, ho, wo)
 
     @staticmethod
     def backward(ctx: Any, gz2: Tensor) -> tuple[Tensor | None, ...]:
         spec: LeanSpec = ctx.spec
-        n, big_p, h, w, ho, wo = ctx.shape
+        n, _, h, w, ho, wo = ctx.shape
+        s = spec.stride
         saved = ctx.saved_tensors
-        z1r, c1r, dpr, dcr, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc = saved[:14]
-        params = saved[14:]
+        k = 1 if spec.recompute else 4
+        m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc = saved[k : k + 10]
+        params = saved[k + 10 :]
         g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
+        z1r = saved[0]
+        prim4 = cheap4 = None
+        if spec.recompute:  # the depthwise convs again, from z1 and the saved statistics
+            prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
+            c1r = to_rows(_dw(prim4, wc, 1))
+            cheap4 = from_rows(_act(c1r, gc, bc, mc, ic), n, h, w)
+            dpr, dcr = to_rows(_dw(prim4, wdp, s)), to_rows(_dw(cheap4, wdc, s))
+        else:
+            c1r, dpr, dcr = saved[1:4]
         per = params[11:]
-        m, eps, s, hw = len(spec.widths), spec.eps, spec.stride, ho * wo
+        m, eps = len(spec.widths), spec.eps
         se_params = [t for i in range(m) for t in per[5 * i : 5 * i + 4]]
         w2 = per[4::5]
         gz2r = to_rows(gz2.contiguous(memory_format=CHANNELS_LAST))
@@ -341,42 +483,19 @@ class LeanExpand(torch.autograd.Function):
             ppg, pcg = pp.detach().requires_grad_(), pc.detach().requires_grad_()
             sep = [t.detach().requires_grad_() for t in se_params]
             ep, ec = ctx.se(ppg, pcg, sep, spec.reduced)
-        # projection: weight gradients and the gradient of the excited halves
-        ap = _act(dpr, gdp, bdp, mdp, idp).view(n, hw, big_p)
-        ac = _act(dcr, gdc, bdc, mdc, idc).view(n, hw, big_p)
-        ep_d, ec_d = ep.detach(), ec.detach()
-        exp_rows = (ap * ep_d[:, None, :]).view(-1, big_p)
-        exc_rows = (ac * ec_d[:, None, :]).view(-1, big_p)
-        g_w2: list[Tensor] = []
-        gp_blocks: list[Tensor] = []
-        gc_blocks: list[Tensor] = []
-        off = 0
-        for i, (wi, w2i) in enumerate(zip(spec.widths, w2, strict=True)):
-            seg = slice(off, off + wi)
-            gi = gz2r[:, i * spec.q : (i + 1) * spec.q]
-            g_w2.append(torch.cat([gi.t() @ exp_rows[:, seg], gi.t() @ exc_rows[:, seg]], dim=1))
-            gp_blocks.append(gi @ w2i[:, :wi])
-            gc_blocks.append(gi @ w2i[:, wi:])
-            off += wi
-        del exp_rows, exc_rows
-        g_exp = torch.cat(gp_blocks, dim=1).view(n, hw, big_p)
-        g_exc = torch.cat(gc_blocks, dim=1).view(n, hw, big_p)
-        del gp_blocks, gc_blocks
-        g_ep, g_ec = (g_exp * ap).sum(1), (g_exc * ac).sum(1)
-        del ap, ac
-        grads = torch.autograd.grad([ep, ec], [ppg, pcg, *sep], [g_ep, g_ec])
-        g_pp, g_pc, g_se = grads[0], grads[1], grads[2:]
-        g_ap = g_exp.mul_(ep_d[:, None, :]).add_(g_pp[:, None, :] / hw).view(-1, big_p)
-        g_ac = g_exc.mul_(ec_d[:, None, :]).add_(g_pc[:, None, :] / hw).view(-1, big_p)
-        g_dp, g_gdp, g_bdp = _bn_act_back(g_ap, dpr, gdp, bdp, mdp, idp, eps)
-        del g_ap
-        g_dc, g_gdc, g_bdc = _bn_act_back(g_ac, dcr, gdc, bdc, mdc, idc, eps)
-        del g_ac
+        halves = ((dpr, gdp, bdp, mdp, idp), (dcr, gdc, bdc, mdc, idc))
+        project_back = _fused_back if _fused(spec, dpr) else _unfused_back
+        g_w2, (g_dp, g_gdp, g_bdp), (g_dc, g_gdc, g_bdc), g_se = project_back(
+            spec, ctx.se, gz2r, halves, w2, (ep, ec), (ppg, pcg, sep), n
+        )
+        del halves, dpr, dcr
         # main depthwise conv of both halves
-        prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
+        if prim4 is None:
+            prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
         g_prim, g_wdp = _dw_back(from_rows(g_dp, n, ho, wo), prim4, wdp, s)
         del g_dp
-        cheap4 = from_rows(_act(c1r, gc, bc, mc, ic), n, h, w)
+        if cheap4 is None:
+            cheap4 = from_rows(_act(c1r, gc, bc, mc, ic), n, h, w)
         g_cheap, g_wdc = _dw_back(from_rows(g_dc, n, ho, wo), cheap4, wdc, s)
         del g_dc, cheap4
         # Ghost cheap conv

@@ -130,15 +130,23 @@ static inline float exp_clamped(float x)  /* exp(x), x clamped to [-87, 88]; ~1e
     return p * u.f;
 }
 
-void bn_stats_rows(const float *restrict z, double *restrict s, double *restrict sq,
-                   long C, long r0, long r1)
+/* column sums of (z - sh) and (z - sh)^2, sh = the tensor's first row (a shift that keeps
+   E[x^2] - E[x]^2 accurate); float over blocks of 32 rows, then double */
+void bn_stats_rows(const float *restrict z, const float *restrict sh, double *restrict s,
+                   double *restrict sq, float *restrict t1, float *restrict t2, long C,
+                   long r0, long r1)
 {
     for (long r = r0; r < r1; ++r) {
         const float *zr = z + (size_t)r * C;
         for (long c = 0; c < C; ++c) {
-            double v = zr[c];
-            s[c] += v;
-            sq[c] += v * v;
+            float v = zr[c] - sh[c];
+            t1[c] += v;
+            t2[c] += v * v;
+        }
+        if ((r - r0) % 32 == 31 || r == r1 - 1) {
+            for (long c = 0; c < C; ++c) {
+                s[c] += t1[c]; sq[c] += t2[c]; t1[c] = 0.0f; t2[c] = 0.0f;
+            }
         }
     }
 }
@@ -156,18 +164,55 @@ void silu_affine_rows(const float *restrict z, float *restrict a, const float *r
     }
 }
 
-void bnsilu_reduce_rows(const float *restrict ga, const float *restrict z,
+/* ---- narrow Ghost projections fused with Squeeze-Excite (SE) and BN + SiLU ----
+   A chunk half: rows z (R, C) of R = N * HW pixels (sample n = r / HW), its BN + SiLU
+   a = silu(z * scale + shift), the SE factor m (N, C) and the projection: the columns
+   [ends[i-1], ends[i]) are candidate i, whose q outputs are columns [i q, i q + q) of
+   z2 (R, nseg q); w (q, C): column c holds the weights of c's candidate. */
+typedef struct {
+    const float *gz2;   /* (R, nseg q) gradient of z2 */
+    const float *w;     /* (q, C) */
+    const long *ends;   /* nseg segment ends */
+    const float *m;     /* (N, C) SE factor */
+    const float *gpool; /* (N, C) gradient of the pooled mean, divided by HW */
+    long nseg, q, hw;
+} proj_t;
+
+static inline float silu_of(float u) { return u / (1.0f + exp_clamped(-u)); }
+
+/* g[c] = m[n, c] * sum_o gz2[r, i q + o] * w[o, c] + gpool[n, c]: the gradient of a */
+static void proj_grad_row(const proj_t *p, long r, long C, float *restrict g)
+{
+    long n = r / p->hw, lo = 0, q = p->q;
+    const float *gr = p->gz2 + (size_t)r * p->nseg * q;
+    for (long i = 0; i < p->nseg; ++i) {
+        long hi = p->ends[i];
+        for (long c = lo; c < hi; ++c) g[c] = 0.0f;
+        for (long o = 0; o < q; ++o) {
+            float go = gr[i * q + o];
+            const float *wo = p->w + (size_t)o * C;
+            for (long c = lo; c < hi; ++c) g[c] += go * wo[c];
+        }
+        lo = hi;
+    }
+    const float *mn = p->m + (size_t)n * C, *gp = p->gpool + (size_t)n * C;
+    for (long c = 0; c < C; ++c) g[c] = g[c] * mn[c] + gp[c];
+}
+
+void bnsilu_reduce_rows(const float *restrict ga, const proj_t *proj, const float *restrict z,
                         const float *restrict scale, const float *restrict shift,
                         const float *restrict mean, float *restrict gy_out,
                         double *restrict s1, double *restrict s2, long C, long r0, long r1)
 {
     /* gy = silu'(u) * ga written out; its column sums (and with z - mean) accumulated in
-       float over blocks of 64 rows, then in double */
+       float over blocks of 64 rows, then in double. ga is read, or (proj) computed. */
     float *t1 = (float *)calloc((size_t)C, sizeof(float));
     float *t2 = (float *)calloc((size_t)C, sizeof(float));
-    if (!t1 || !t2) { free(t1); free(t2); return; }
+    float *buf = proj ? (float *)malloc((size_t)C * sizeof(float)) : NULL;
+    if (!t1 || !t2 || (proj && !buf)) { free(t1); free(t2); free(buf); return; }
     for (long r = r0; r < r1; ++r) {
-        const float *gr = ga + (size_t)r * C, *zr = z + (size_t)r * C;
+        const float *gr, *zr = z + (size_t)r * C;
+        if (proj) { proj_grad_row(proj, r, C, buf); gr = buf; } else gr = ga + (size_t)r * C;
         float *out = gy_out + (size_t)r * C;
         for (long c = 0; c < C; ++c) {
             float u = zr[c] * scale[c] + shift[c];
@@ -183,7 +228,75 @@ void bnsilu_reduce_rows(const float *restrict ga, const float *restrict z,
             }
         }
     }
-    free(t1); free(t2);
+    free(t1); free(t2); free(buf);
+}
+
+/* per-sample column sums of a over rows [r0, r1) into pool (N, C) (double; float blocks
+   of at most 64 rows of one sample) */
+void silu_pool_rows(const float *restrict z, const float *restrict scale,
+                    const float *restrict shift, double *restrict pool, float *restrict t,
+                    long C, long hw, long r0, long r1)
+{
+    for (long r = r0; r < r1; ++r) {
+        const float *zr = z + (size_t)r * C;
+        for (long c = 0; c < C; ++c) t[c] += silu_of(zr[c] * scale[c] + shift[c]);
+        if ((r - r0) % 64 == 63 || r == r1 - 1 || r % hw == hw - 1) {
+            double *pn = pool + (size_t)(r / hw) * C;
+            for (long c = 0; c < C; ++c) { pn[c] += t[c]; t[c] = 0.0f; }
+        }
+    }
+}
+
+/* z2[r, i q + o] (+)= sum over candidate i's columns c of a[r, c] m[n, c] w[o, c] */
+void proj_fwd_rows(const float *restrict z, const float *restrict scale,
+                   const float *restrict shift, const proj_t *p, float *restrict z2,
+                   float *restrict buf, long C, long add, long r0, long r1)
+{
+    long q = p->q;
+    for (long r = r0; r < r1; ++r) {
+        const float *zr = z + (size_t)r * C, *mn = p->m + (size_t)(r / p->hw) * C;
+        for (long c = 0; c < C; ++c) buf[c] = silu_of(zr[c] * scale[c] + shift[c]) * mn[c];
+        float *out = z2 + (size_t)r * p->nseg * q;
+        long lo = 0;
+        for (long i = 0; i < p->nseg; ++i) {
+            long hi = p->ends[i];
+            for (long o = 0; o < q; ++o) {
+                const float *wo = p->w + (size_t)o * C;
+                float t[16] = {0.0f}, acc = 0.0f;
+                long c = lo;
+                for (; c + 16 <= hi; c += 16)
+                    for (int k = 0; k < 16; ++k) t[k] += buf[c + k] * wo[c + k];
+                for (; c < hi; ++c) acc += buf[c] * wo[c];
+                for (int k = 0; k < 16; ++k) acc += t[k];
+                out[i * q + o] = add ? out[i * q + o] + acc : acc;
+            }
+            lo = hi;
+        }
+    }
+}
+
+/* tt[n, o, c] += sum over rows r of sample n of gz2[r, i q + o] * a[r, c] (c in candidate i) */
+void proj_back_rows(const float *restrict z, const float *restrict scale,
+                    const float *restrict shift, const proj_t *p, float *restrict tt,
+                    float *restrict buf, long C, long r0, long r1)
+{
+    long q = p->q;
+    for (long r = r0; r < r1; ++r) {
+        const float *zr = z + (size_t)r * C;
+        for (long c = 0; c < C; ++c) buf[c] = silu_of(zr[c] * scale[c] + shift[c]);
+        const float *gr = p->gz2 + (size_t)r * p->nseg * q;
+        float *tn = tt + (size_t)(r / p->hw) * q * C;
+        long lo = 0;
+        for (long i = 0; i < p->nseg; ++i) {
+            long hi = p->ends[i];
+            for (long o = 0; o < q; ++o) {
+                float go = gr[i * q + o];
+                float *to = tn + (size_t)o * C;
+                for (long c = lo; c < hi; ++c) to[c] += go * buf[c];
+            }
+            lo = hi;
+        }
+    }
 }
 
 /* in place: gz = ka * gy + kb * z + kc, gy read from (and gz written to) the same buffer */
@@ -242,7 +355,8 @@ int bn_stats(const float *z, double *s, double *sq, long R, long C, long par)
 {
     int nt = NT_MAX();
     double *ps = (double *)calloc((size_t)nt * C * 2, sizeof(double));
-    if (!ps) return 1;
+    float *pt = (float *)calloc((size_t)nt * C * 2, sizeof(float));
+    if (!ps || !pt) { free(ps); free(pt); return 1; }
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
@@ -252,7 +366,8 @@ int bn_stats(const float *z, double *s, double *sq, long R, long C, long par)
 #pragma omp single
         used = k;
 #endif
-        bn_stats_rows(z, ps + (size_t)t * 2 * C, ps + (size_t)t * 2 * C + C, C,
+        size_t o = (size_t)t * 2 * C;
+        bn_stats_rows(z, z, ps + o, ps + o + C, pt + o, pt + o + C, C,
                       R * t / k, R * (t + 1) / k);
     }
     for (int t = 0; t < used; ++t)
@@ -260,8 +375,83 @@ int bn_stats(const float *z, double *s, double *sq, long R, long C, long par)
             s[c] += ps[(size_t)t * 2 * C + c];
             sq[c] += ps[(size_t)t * 2 * C + C + c];
         }
-    free(ps);
+    free(ps); free(pt);
     return 0;
+}
+
+int silu_pool(const float *z, const float *scale, const float *shift, double *pool, long R,
+              long C, long N, long hw, long par)
+{
+    int nt = NT_MAX();
+    size_t n = (size_t)N * C;
+    double *pp = (double *)calloc((size_t)nt * n, sizeof(double));
+    float *pt = (float *)calloc((size_t)nt * C, sizeof(float));
+    if (!pp || !pt) { free(pp); free(pt); return 1; }
+    int used = 1;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#pragma omp single
+        used = k;
+#endif
+        silu_pool_rows(z, scale, shift, pp + (size_t)t * n, pt + (size_t)t * C, C, hw,
+                       R * t / k, R * (t + 1) / k);
+    }
+    for (int t = 0; t < used; ++t)
+        for (size_t i = 0; i < n; ++i) pool[i] += pp[(size_t)t * n + i];
+    free(pp); free(pt);
+    return 0;
+}
+
+int proj_forward(const float *z, const float *scale, const float *shift, const float *m,
+                 const float *w, const long *ends, float *z2, long R, long C, long nseg,
+                 long q, long hw, long add, long par)
+{
+    proj_t p = {NULL, w, ends, m, NULL, nseg, q, hw};
+    int nt = NT_MAX(), fail = 0;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#endif
+        float *buf = (float *)malloc((size_t)C * sizeof(float));
+        if (buf) proj_fwd_rows(z, scale, shift, &p, z2, buf, C, add, R * t / k, R * (t + 1) / k);
+        else fail = 1;
+        free(buf);
+    }
+    return fail;
+}
+
+int proj_backward(const float *z, const float *scale, const float *shift, const float *gz2,
+                  const long *ends, float *tt, long R, long C, long N, long nseg, long q,
+                  long hw, long par)
+{
+    proj_t p = {gz2, NULL, ends, NULL, NULL, nseg, q, hw};
+    int nt = NT_MAX(), fail = 0;
+    size_t n = (size_t)N * q * C;
+    float *parts = (float *)calloc((size_t)nt * n, sizeof(float));
+    if (!parts) return 1;
+    int used = 1;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        int t = 0, k = 1;
+#ifdef _OPENMP
+        t = omp_get_thread_num(); k = omp_get_num_threads();
+#pragma omp single
+        used = k;
+#endif
+        float *buf = (float *)malloc((size_t)C * sizeof(float));
+        if (buf) proj_back_rows(z, scale, shift, &p, parts + (size_t)t * n, buf, C,
+                                R * t / k, R * (t + 1) / k);
+        else fail = 1;
+        free(buf);
+    }
+    add_parts(tt, parts, used, n);
+    free(parts);
+    return fail;
 }
 
 int silu_affine(const float *z, float *a, const float *scale, const float *shift, long R,
@@ -279,9 +469,10 @@ int silu_affine(const float *z, float *a, const float *scale, const float *shift
     return 0;
 }
 
-int bnsilu_backward(const float *ga, const float *z, const float *scale, const float *shift,
-                    const float *mean, const float *gamma, const float *invstd, float *gz,
-                    double *s1, double *s2, long R, long C, long par)
+static int bnsilu_backward_p(const float *ga, const proj_t *proj, const float *z,
+                             const float *scale, const float *shift, const float *mean,
+                             const float *gamma, const float *invstd, float *gz, double *s1,
+                             double *s2, long R, long C, long par)
 {
     int nt = NT_MAX();
     double *ps = (double *)calloc((size_t)nt * C * 2, sizeof(double));
@@ -297,7 +488,7 @@ int bnsilu_backward(const float *ga, const float *z, const float *scale, const f
         used = k;
 #endif
         long r0 = R * t / k, r1 = R * (t + 1) / k;
-        bnsilu_reduce_rows(ga, z, scale, shift, mean, gz, ps + (size_t)t * 2 * C,
+        bnsilu_reduce_rows(ga, proj, z, scale, shift, mean, gz, ps + (size_t)t * 2 * C,
                            ps + (size_t)t * 2 * C + C, C, r0, r1);
 #pragma omp barrier
 #pragma omp single
@@ -318,6 +509,26 @@ int bnsilu_backward(const float *ga, const float *z, const float *scale, const f
     }
     free(ps); free(k3);
     return 0;
+}
+
+int bnsilu_backward(const float *ga, const float *z, const float *scale, const float *shift,
+                    const float *mean, const float *gamma, const float *invstd, float *gz,
+                    double *s1, double *s2, long R, long C, long par)
+{
+    return bnsilu_backward_p(ga, NULL, z, scale, shift, mean, gamma, invstd, gz, s1, s2, R, C,
+                             par);
+}
+
+/* bnsilu_backward with the gradient of a computed from a narrow projection (proj_t) */
+int bnsilu_proj_backward(const float *gz2, const float *w, const long *ends, const float *m,
+                         const float *gpool, const float *z, const float *scale,
+                         const float *shift, const float *mean, const float *gamma,
+                         const float *invstd, float *gz, double *s1, double *s2, long R,
+                         long C, long nseg, long q, long hw, long par)
+{
+    proj_t p = {gz2, w, ends, m, gpool, nseg, q, hw};
+    return bnsilu_backward_p(NULL, &p, z, scale, shift, mean, gamma, invstd, gz, s1, s2, R, C,
+                             par);
 }
 """
 
@@ -372,6 +583,10 @@ def _compile() -> ctypes.CDLL:
         "bn_stats": [ptr] * 3 + [long] * 3,
         "silu_affine": [ptr] * 4 + [long] * 3,
         "bnsilu_backward": [ptr] * 10 + [long] * 3,
+        "silu_pool": [ptr] * 4 + [long] * 5,
+        "proj_forward": [ptr] * 7 + [long] * 7,
+        "proj_backward": [ptr] * 6 + [long] * 7,
+        "bnsilu_proj_backward": [ptr] * 14 + [long] * 6,
     }
     for name, args in signatures.items():
         fn = getattr(lib_, name)
@@ -431,12 +646,13 @@ def _check(rc: int, name: str) -> None:
 def bn_stats(rows: Tensor) -> tuple[Tensor, Tensor]:
     """Per-column mean and biased variance of a contiguous float32 (R, C) matrix.
 
-    Sums run in float64 (one pass), so ``E[x^2] - E[x]^2`` keeps float32 accuracy.
+    One pass: sums of ``x - x[0]`` and its square (the first row as a shift, so
+    ``E[x^2] - E[x]^2`` does not cancel), in float over blocks of 32 rows, then in float64.
 
     Example:
-        >>> x = torch.randn(1000, 3)
+        >>> x = torch.randn(1000, 3) + 100.0
         >>> m, v = bn_stats(x) if available() else (x.mean(0), x.var(0, unbiased=False))
-        >>> bool(torch.allclose(v, x.var(0, unbiased=False), atol=1e-5))
+        >>> bool(torch.allclose(v, x.var(0, unbiased=False), rtol=1e-4))
         True
     """
     lib = _lib_or_raise()
@@ -445,8 +661,9 @@ def bn_stats(rows: Tensor) -> tuple[Tensor, Tensor]:
     s = torch.zeros(c, dtype=torch.float64)
     sq = torch.zeros(c, dtype=torch.float64)
     _check(lib.bn_stats(rows.data_ptr(), s.data_ptr(), sq.data_ptr(), r, c, _par(r * c)), "bn")
-    mean = s / r
-    var = (sq / r - mean * mean).clamp_(min=0.0)
+    d = s / r
+    mean = rows[0].double() + d
+    var = (sq / r - d * d).clamp_(min=0.0)
     _seconds["bn"] += time.perf_counter() - t0
     return mean.float(), var.float()
 
@@ -464,34 +681,141 @@ def silu_affine(rows: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     return out
 
 
+def silu_pool(rows: Tensor, scale: Tensor, shift: Tensor, n: int) -> Tensor:
+    """Per-sample column means (n, C) of ``silu(rows * scale + shift)``, without writing it.
+
+    ``rows`` (R, C) float32 contiguous holds ``n`` samples of ``R / n`` consecutive rows
+    (channels-last pixels). Sums in float over blocks of 64 rows, then in float64.
+
+    Example:
+        >>> z = torch.randn(12, 5)
+        >>> sc, sh = torch.rand(5), torch.randn(5)
+        >>> ref = torch.nn.functional.silu(z * sc + sh).view(3, 4, 5).mean(1)
+        >>> ok = not available() or torch.allclose(silu_pool(z, sc, sh, 3), ref, atol=1e-6)
+        >>> ok
+        True
+    """
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    r, c = rows.shape
+    pool = torch.zeros(n, c, dtype=torch.float64)
+    sc, sh = scale.contiguous(), shift.contiguous()
+    _check(lib.silu_pool(rows.data_ptr(), sc.data_ptr(), sh.data_ptr(), pool.data_ptr(), r, c,
+                         n, r // n, _par(r * c)), "silu_pool")  # fmt: skip
+    _seconds["bn"] += time.perf_counter() - t0
+    return (pool / (r // n)).float()
+
+
+def proj_forward(
+    rows: Tensor,
+    scale: Tensor,
+    shift: Tensor,
+    mult: Tensor,
+    weight: Tensor,
+    ends: Tensor,
+    out: Tensor | None = None,
+) -> Tensor:
+    """A narrow segmented projection of ``silu(rows * scale + shift) * mult`` (one pass).
+
+    Column segment ``i`` of the rows (``ends``: cumulative segment ends) is one candidate;
+    its ``q`` outputs are columns ``i q .. i q + q`` of the result: ``out[r, i q + o] =
+    sum_{c in i} a[r, c] mult[n, c] weight[o, c]`` (``n``: the sample of row ``r``).
+
+    Args:
+        rows: (R, C) float32 contiguous, ``n`` samples of ``R / n`` rows.
+        scale: (C,) per-column scale of the BN.
+        shift: (C,) per-column shift.
+        mult: (n, C) per-sample factor (Squeeze-Excite).
+        weight: (q, C): column ``c`` holds the weights of ``c``'s candidate.
+        ends: (segments,) int64 cumulative column ends.
+        out: (R, segments q) float32 to add to (default: a new tensor).
+
+    Returns:
+        (R, segments q).
+    """
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    r, c = rows.shape
+    n, q, nseg = mult.shape[0], weight.shape[0], ends.shape[0]
+    add = out is not None
+    res = out if out is not None else torch.empty(r, nseg * q, dtype=rows.dtype)
+    args = [t.contiguous() for t in (scale, shift, mult, weight, ends)]
+    rc = lib.proj_forward(rows.data_ptr(), *[t.data_ptr() for t in args], res.data_ptr(), r, c,
+                          nseg, q, r // n, int(add), _par(r * c * q))  # fmt: skip
+    _check(rc, "proj_forward")
+    _seconds["bn"] += time.perf_counter() - t0
+    return res
+
+
+def proj_backward(
+    rows: Tensor, scale: Tensor, shift: Tensor, gz2: Tensor, ends: Tensor, n: int
+) -> Tensor:
+    """Per-sample products (n, q, C) of :func:`proj_forward`'s output gradient and activation.
+
+    ``out[n, o, c] = sum over the rows r of sample n of gz2[r, i q + o] * a[r, c]`` for ``c``
+    in segment ``i``, ``a = silu(rows * scale + shift)``; from it the projection's weight
+    gradient and the Squeeze-Excite factor's gradient are small contractions.
+    """
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    r, c = rows.shape
+    nseg = ends.shape[0]
+    q = gz2.shape[1] // nseg
+    tt = torch.zeros(n, q, c, dtype=rows.dtype)
+    args = [t.contiguous() for t in (scale, shift, gz2, ends)]
+    rc = lib.proj_backward(rows.data_ptr(), *[t.data_ptr() for t in args], tt.data_ptr(), r, c,
+                           n, nseg, q, r // n, _par(r * c * q))  # fmt: skip
+    _check(rc, "proj_backward")
+    _seconds["bn"] += time.perf_counter() - t0
+    return tt
+
+
 def bn_silu_backward(
-    ga: Tensor, rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor
+    ga: Tensor | None,
+    rows: Tensor,
+    gamma: Tensor,
+    beta: Tensor,
+    mean: Tensor,
+    invstd: Tensor,
+    proj: tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics, two passes.
 
     Args:
-        ga: gradient of the activation, (R, C) float32 contiguous.
+        ga: gradient of the activation, (R, C) float32 contiguous (None with ``proj``).
         rows: the BN input, (R, C) float32 contiguous.
         gamma: BN weight.
         beta: BN bias.
         mean: batch mean.
         invstd: batch ``1 / sqrt(var + eps)``.
+        proj: ``(gz2, weight, ends, mult, gpool)``: the activation feeds
+            :func:`proj_forward` (times ``mult``) and a mean pool whose gradient, divided by
+            the pixels per sample, is ``gpool`` (n, C); the activation's gradient
+            ``mult * (gz2 projected back) + gpool`` is computed on the fly, never stored.
     """
     lib = _lib_or_raise()
     t0 = time.perf_counter()
     r, c = rows.shape
-    ga = ga.contiguous()
     scale = (gamma * invstd).contiguous()
     shift = (beta - mean * scale).contiguous()
-    mean_c, gamma_c, inv_c = mean.contiguous(), gamma.contiguous(), invstd.contiguous()
+    stats = [t.contiguous() for t in (scale, shift, mean, gamma, invstd)]
     s1 = torch.zeros(c, dtype=torch.float64)
     s2 = torch.zeros(c, dtype=torch.float64)
     gz = torch.empty_like(rows)
-    rc = lib.bnsilu_backward(
-        ga.data_ptr(), rows.data_ptr(), scale.data_ptr(), shift.data_ptr(), mean_c.data_ptr(),
-        gamma_c.data_ptr(), inv_c.data_ptr(), gz.data_ptr(), s1.data_ptr(), s2.data_ptr(),
-        r, c, _par(r * c),
-    )  # fmt: skip
+    tail = [gz.data_ptr(), s1.data_ptr(), s2.data_ptr(), r, c]
+    if proj is None:
+        assert ga is not None
+        ga = ga.contiguous()
+        rc = lib.bnsilu_backward(ga.data_ptr(), rows.data_ptr(), *[t.data_ptr() for t in stats],
+                                 *tail, _par(r * c))  # fmt: skip
+    else:
+        gz2, weight, ends, mult, gpool = (t.contiguous() for t in proj)
+        nseg, q = ends.shape[0], weight.shape[0]
+        rc = lib.bnsilu_proj_backward(
+            gz2.data_ptr(), weight.data_ptr(), ends.data_ptr(), mult.data_ptr(),
+            gpool.data_ptr(), rows.data_ptr(), *[t.data_ptr() for t in stats], *tail, nseg, q,
+            r // mult.shape[0], _par(r * c * q),
+        )  # fmt: skip
     _check(rc, "bn_silu_backward")
     _seconds["bn"] += time.perf_counter() - t0
     return gz, (s2 * invstd.double()).to(gamma.dtype), s1.to(beta.dtype)
