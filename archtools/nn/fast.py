@@ -275,7 +275,6 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
     for b, wi in zip(blocks, widths, strict=True):
         total += wi
         ends[b.g1.kernel] = total
-    z1 = conv1x1(x, torch.cat([b.g1.primary.weight.flatten(1) for b in blocks]))
 
     def cat(ts: list[Tensor]) -> Tensor:
         return torch.cat(ts) if len(ts) > 1 else ts[0]
@@ -321,7 +320,8 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
         ),
         recompute=recompute,
     )
-    z2 = cast(Tensor, LeanExpand.apply(spec, z1, *params))
+    w1 = torch.cat([b.g1.primary.weight.flatten(1) for b in blocks])
+    z2 = cast(Tensor, LeanExpand.apply(spec, x, w1, *params))
     return _chunk_tail(ch, z2, w, True, True)
 
 

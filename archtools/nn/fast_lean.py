@@ -12,13 +12,24 @@ sharing the depthwise kernel K; see :mod:`archtools.nn.fast`) as ONE autograd fu
 
 and saves only the raw outputs of its convolutions (``z1``, ``c1``, ``d_p``, ``d_c``), the
 per-channel batch statistics and the (small) pooled vectors. Its backward recomputes each
-BN + SiLU from the saved raw tensor (elementwise passes; no convolution or matrix product is
-run twice) and applies the aten backward kernels directly (``native_batch_norm_backward``,
-``silu_backward``, ``convolution_backward``). No concatenation of the expansion is ever
-made: the main depthwise conv runs on the primary half and on the cheap half of every
-candidate's expansion separately (a depthwise conv is per channel), and the Ghost cheap
-convs of kernel 3 run as kernel 5 with zero-padded weights (their weight gradient is
-computed as a 3x3 one on their channel range), so each stage is one op.
+BN + SiLU from the saved raw tensor (elementwise passes; no matrix product is run twice)
+and applies the backward kernels directly (the native ones of :mod:`archtools.nn.kernels`
+on float32, aten's ``native_batch_norm_backward``, ``silu_backward`` and
+``convolution_backward`` otherwise). No concatenation of the expansion is ever made: the
+main depthwise conv runs on the primary half and on the cheap half of every candidate's
+expansion separately (a depthwise conv is per channel), and the Ghost cheap convs of
+kernel 3 run as kernel 5 with zero-padded weights (their weight gradient is computed as a
+3x3 one on their channel range), so each stage is one op.
+
+Two refinements for the large early layers:
+
+- narrow projections (at most :data:`FUSED_Q` outputs per candidate) run Squeeze-Excite
+  scaling, projection and their backward in native kernels that recompute the activation
+  of ``d_p`` / ``d_c`` on the fly: about nine passes (reads and writes) over each of them
+  per step instead of about thirty, and no per-candidate products;
+- with ``LeanSpec.recompute`` (chunks above ``checkpoint_mb``, :mod:`archtools.nn.fast`)
+  only the chunk's input is kept and the backward recomputes the four convolutions from
+  it (a whole recomputation would also redo every statistic, SE and projection).
 
 The function is exact: the same arithmetic as the naive blocks up to float summation order
 (float64: ~1e-14 relative on whole layers; the tests require 1e-10). BN running statistics
@@ -88,8 +99,9 @@ class LeanSpec:
         stride: stride of the main depthwise conv.
         eps: batch-norm epsilon.
         groups: BN parts of the four normalised tensors (``z1``, ``c1``, ``d_p``, ``d_c``).
-        recompute: keep only ``z1`` (and the batch statistics) for the backward pass, which
-            recomputes ``c1``, ``d_p`` and ``d_c`` (three depthwise convs) from it.
+        recompute: keep only the chunk's input (and the batch statistics) for the backward
+            pass, which recomputes ``z1``, ``c1``, ``d_p`` and ``d_c`` (the 1x1 product and
+            three depthwise convs) from it.
     """
 
     widths: tuple[int, ...]
@@ -393,23 +405,26 @@ class _SE:
 
 
 class LeanExpand(torch.autograd.Function):
-    """``z1 -> z2`` of a chunk with the lean backward (see the module docstring).
+    """``x -> z2`` of a chunk with the lean backward (see the module docstring).
 
-    Inputs: ``spec``; ``z1`` (N, P, H, W) channels-last; the BN parameters and conv weights
+    Inputs: ``spec``; the chunk's input ``x`` (N, Cin, H, W) channels-last; the expansion
+    1x1 weights ``w1`` (P, Cin) of the candidates side by side; the BN parameters and conv weights
     ``g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc``; then per candidate the SE tensors
     ``reduce.weight (r, 2w), reduce.bias, expand.weight (2w, r), expand.bias`` and the
     projection weight ``(q, 2w)``. Output: ``z2`` (N, m q, Ho, Wo) channels-last.
     """
 
     @staticmethod
-    def forward(ctx: Any, spec: LeanSpec, z1: Tensor, *params: Tensor) -> Tensor:
+    def forward(ctx: Any, spec: LeanSpec, x: Tensor, w1: Tensor, *params: Tensor) -> Tensor:
         g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
         per = params[11:]
         se_params = [t for i in range(len(spec.widths)) for t in per[5 * i : 5 * i + 4]]
         w2 = per[4::5]
-        n, big_p, h, w = z1.shape
+        n, _, h, w = x.shape
+        big_p = w1.shape[0]
         s, eps = spec.stride, spec.eps
-        z1r = to_rows(z1.contiguous(memory_format=CHANNELS_LAST))
+        xr = to_rows(x.contiguous(memory_format=CHANNELS_LAST))
+        z1r = torch.mm(xr, w1.t())
         groups = spec.groups
         prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps)
         prim4 = from_rows(prim, n, h, w)
@@ -421,7 +436,7 @@ class LeanExpand(torch.autograd.Function):
         del prim, prim4, cheap
         ho, wo = dp.shape[-2:]
         dpr, dcr = to_rows(dp), to_rows(dc)
-        se = _SE.of(spec.widths, z1.device)
+        se = _SE.of(spec.widths, x.device)
         if _fused(spec, dpr):  # SE scale and projection in the kernels: a_p, a_c never stored
             mdp, idp = _native_stats(dpr, groups[2], eps)
             mdc, idc = _native_stats(dcr, groups[3], eps)
@@ -450,8 +465,8 @@ class LeanExpand(torch.autograd.Function):
             if bn.num_batches_tracked is not None:
                 bn.num_batches_tracked.add_(1)
         ctx.spec, ctx.shape, ctx.se = spec, (n, big_p, h, w, ho, wo), se
-        kept = (z1r,) if spec.recompute else (z1r, c1r, dpr, dcr)
-        ctx.save_for_backward(*kept, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, *params)
+        kept = (xr,) if spec.recompute else (xr, z1r, c1r, dpr, dcr)
+        ctx.save_for_backward(*kept, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, w1, *params)
         return from_rows(z2, n, ho, wo)
 
     @staticmethod
@@ -460,19 +475,20 @@ class LeanExpand(torch.autograd.Function):
         n, _, h, w, ho, wo = ctx.shape
         s = spec.stride
         saved = ctx.saved_tensors
-        k = 1 if spec.recompute else 4
-        m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc = saved[k : k + 10]
-        params = saved[k + 10 :]
+        k = 1 if spec.recompute else 5
+        m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, w1 = saved[k : k + 11]
+        params = saved[k + 11 :]
         g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
-        z1r = saved[0]
+        xr = saved[0]
         prim4 = cheap4 = None
-        if spec.recompute:  # the depthwise convs again, from z1 and the saved statistics
+        if spec.recompute:  # the convolutions again, from x and the saved statistics
+            z1r = torch.mm(xr, w1.t())
             prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
             c1r = to_rows(_dw(prim4, wc, 1))
             cheap4 = from_rows(_act(c1r, gc, bc, mc, ic), n, h, w)
             dpr, dcr = to_rows(_dw(prim4, wdp, s)), to_rows(_dw(cheap4, wdc, s))
         else:
-            c1r, dpr, dcr = saved[1:4]
+            z1r, c1r, dpr, dcr = saved[1:5]
         per = params[11:]
         m, eps = len(spec.widths), spec.eps
         se_params = [t for i in range(m) for t in per[5 * i : 5 * i + 4]]
@@ -506,10 +522,13 @@ class LeanExpand(torch.autograd.Function):
         g_prim_rows = to_rows(g_prim).add_(to_rows(g_prim2))
         del g_prim2
         g_z1, g_g1, g_b1 = _bn_act_back(g_prim_rows, z1r, g1, b1, m1, i1, eps)
+        del g_prim_rows, z1r
+        g_x = from_rows(torch.mm(g_z1, w1), n, h, w) if ctx.needs_input_grad[1] else None
+        g_w1 = torch.mm(g_z1.t(), xr) if ctx.needs_input_grad[2] else None
         per_grads: list[Tensor] = []
         for i in range(m):
             per_grads += [*g_se[4 * i : 4 * i + 4], g_w2[i]]
         return (
-            None, from_rows(g_z1, n, h, w),
+            None, g_x, g_w1,
             g_g1, g_b1, g_wc, g_gc, g_bc, g_wdp, g_wdc, g_gdp, g_bdp, g_gdc, g_bdc, *per_grads,
         )  # fmt: skip

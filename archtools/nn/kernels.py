@@ -132,6 +132,56 @@ static inline float exp_clamped(float x)  /* exp(x), x clamped to [-87, 88]; ~1e
 
 /* column sums of (z - sh) and (z - sh)^2, sh = the tensor's first row (a shift that keeps
    E[x^2] - E[x]^2 accurate); float over blocks of 32 rows, then double */
+/* a[c] = silu(z[c] * scale[c] + shift[c]) and, with sg, its sigmoid: one row of C. With
+   AVX-512, 16 lanes at a time (exp as 2^f scaled by vscalefps, 1 / (1 + e) by a reciprocal
+   estimate and one Newton step: ~1e-7 relative, like the scalar code of the tail). */
+#if defined(__AVX512F__)
+#include <immintrin.h>
+static inline __m512 exp16(__m512 x)
+{
+    x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.0f)), _mm512_set1_ps(-87.0f));
+    __m512 t = _mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f));
+    __m512 fi = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 f = _mm512_sub_ps(t, fi);
+    __m512 p = _mm512_set1_ps(1.535336188319500e-4f);
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.339887440266574e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.618437357674640e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.550332471162809e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(2.402264791363012e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(6.931472028550421e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
+    return _mm512_scalef_ps(p, fi);
+}
+static inline __m512 sigmoid16(__m512 u)
+{
+    __m512 d = _mm512_add_ps(_mm512_set1_ps(1.0f), exp16(_mm512_sub_ps(_mm512_setzero_ps(), u)));
+    __m512 r = _mm512_rcp14_ps(d);
+    return _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
+}
+#endif
+
+static void silu_row(const float *restrict z, const float *restrict scale,
+                     const float *restrict shift, float *restrict a, float *restrict sg,
+                     long C)
+{
+    long c = 0;
+#if defined(__AVX512F__)
+    for (; c + 16 <= C; c += 16) {
+        __m512 u = _mm512_fmadd_ps(_mm512_loadu_ps(z + c), _mm512_loadu_ps(scale + c),
+                                   _mm512_loadu_ps(shift + c));
+        __m512 s = sigmoid16(u);
+        _mm512_storeu_ps(a + c, _mm512_mul_ps(u, s));
+        if (sg) _mm512_storeu_ps(sg + c, s);
+    }
+#endif
+    for (; c < C; ++c) {
+        float u = z[c] * scale[c] + shift[c];
+        float s = 1.0f / (1.0f + exp_clamped(-u));
+        a[c] = u * s;
+        if (sg) sg[c] = s;
+    }
+}
+
 void bn_stats_rows(const float *restrict z, const float *restrict sh, double *restrict s,
                    double *restrict sq, float *restrict t1, float *restrict t2, long C,
                    long r0, long r1)
@@ -157,10 +207,7 @@ void silu_affine_rows(const float *restrict z, float *restrict a, const float *r
     for (long r = r0; r < r1; ++r) {
         const float *zr = z + (size_t)r * C;
         float *ar = a + (size_t)r * C;
-        for (long c = 0; c < C; ++c) {
-            float u = zr[c] * scale[c] + shift[c];
-            ar[c] = u / (1.0f + exp_clamped(-u));
-        }
+        silu_row(zr, scale, shift, ar, NULL, C);
     }
 }
 
@@ -178,25 +225,36 @@ typedef struct {
     long nseg, q, hw;
 } proj_t;
 
-static inline float silu_of(float u) { return u / (1.0f + exp_clamped(-u)); }
-
 /* g[c] = m[n, c] * sum_o gz2[r, i q + o] * w[o, c] + gpool[n, c]: the gradient of a */
 static void proj_grad_row(const proj_t *p, long r, long C, float *restrict g)
 {
     long n = r / p->hw, lo = 0, q = p->q;
     const float *gr = p->gz2 + (size_t)r * p->nseg * q;
+    const float *mn = p->m + (size_t)n * C, *gp = p->gpool + (size_t)n * C;
     for (long i = 0; i < p->nseg; ++i) {
-        long hi = p->ends[i];
-        for (long c = lo; c < hi; ++c) g[c] = 0.0f;
+        long hi = p->ends[i], c = lo;
+#if defined(__AVX512F__)
+        for (; c < hi; c += 16) {  /* the q products summed in a register, tail masked */
+            __mmask16 k = hi - c >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (hi - c)) - 1u);
+            __m512 acc = _mm512_setzero_ps();
+            for (long o = 0; o < q; ++o)
+                acc = _mm512_fmadd_ps(_mm512_set1_ps(gr[i * q + o]),
+                                      _mm512_maskz_loadu_ps(k, p->w + (size_t)o * C + c), acc);
+            acc = _mm512_fmadd_ps(acc, _mm512_maskz_loadu_ps(k, mn + c),
+                                  _mm512_maskz_loadu_ps(k, gp + c));
+            _mm512_mask_storeu_ps(g + c, k, acc);
+        }
+#else
+        for (; c < hi; ++c) g[c] = 0.0f;
         for (long o = 0; o < q; ++o) {
             float go = gr[i * q + o];
             const float *wo = p->w + (size_t)o * C;
-            for (long c = lo; c < hi; ++c) g[c] += go * wo[c];
+            for (c = lo; c < hi; ++c) g[c] += go * wo[c];
         }
+        for (c = lo; c < hi; ++c) g[c] = g[c] * mn[c] + gp[c];
+#endif
         lo = hi;
     }
-    const float *mn = p->m + (size_t)n * C, *gp = p->gpool + (size_t)n * C;
-    for (long c = 0; c < C; ++c) g[c] = g[c] * mn[c] + gp[c];
 }
 
 void bnsilu_reduce_rows(const float *restrict ga, const proj_t *proj, const float *restrict z,
@@ -208,16 +266,16 @@ void bnsilu_reduce_rows(const float *restrict ga, const proj_t *proj, const floa
        float over blocks of 64 rows, then in double. ga is read, or (proj) computed. */
     float *t1 = (float *)calloc((size_t)C, sizeof(float));
     float *t2 = (float *)calloc((size_t)C, sizeof(float));
-    float *buf = proj ? (float *)malloc((size_t)C * sizeof(float)) : NULL;
-    if (!t1 || !t2 || (proj && !buf)) { free(t1); free(t2); free(buf); return; }
+    float *buf = (float *)malloc((size_t)C * 3 * sizeof(float));
+    if (!t1 || !t2 || !buf) { free(t1); free(t2); free(buf); return; }
+    float *act = buf + C, *sg = buf + 2 * C;
     for (long r = r0; r < r1; ++r) {
         const float *gr, *zr = z + (size_t)r * C;
         if (proj) { proj_grad_row(proj, r, C, buf); gr = buf; } else gr = ga + (size_t)r * C;
         float *out = gy_out + (size_t)r * C;
-        for (long c = 0; c < C; ++c) {
-            float u = zr[c] * scale[c] + shift[c];
-            float sg = 1.0f / (1.0f + exp_clamped(-u));
-            float gy = gr[c] * sg * (1.0f + u * (1.0f - sg));
+        silu_row(zr, scale, shift, act, sg, C);
+        for (long c = 0; c < C; ++c) {  /* silu'(u) = s + u s (1 - s) = s + a (1 - s) */
+            float gy = gr[c] * (sg[c] + act[c] * (1.0f - sg[c]));
             out[c] = gy;
             t1[c] += gy;
             t2[c] += gy * (zr[c] - mean[c]);
@@ -235,11 +293,11 @@ void bnsilu_reduce_rows(const float *restrict ga, const proj_t *proj, const floa
    of at most 64 rows of one sample) */
 void silu_pool_rows(const float *restrict z, const float *restrict scale,
                     const float *restrict shift, double *restrict pool, float *restrict t,
-                    long C, long hw, long r0, long r1)
+                    float *restrict buf, long C, long hw, long r0, long r1)
 {
     for (long r = r0; r < r1; ++r) {
-        const float *zr = z + (size_t)r * C;
-        for (long c = 0; c < C; ++c) t[c] += silu_of(zr[c] * scale[c] + shift[c]);
+        silu_row(z + (size_t)r * C, scale, shift, buf, NULL, C);
+        for (long c = 0; c < C; ++c) t[c] += buf[c];
         if ((r - r0) % 64 == 63 || r == r1 - 1 || r % hw == hw - 1) {
             double *pn = pool + (size_t)(r / hw) * C;
             for (long c = 0; c < C; ++c) { pn[c] += t[c]; t[c] = 0.0f; }
@@ -255,19 +313,32 @@ void proj_fwd_rows(const float *restrict z, const float *restrict scale,
     long q = p->q;
     for (long r = r0; r < r1; ++r) {
         const float *zr = z + (size_t)r * C, *mn = p->m + (size_t)(r / p->hw) * C;
-        for (long c = 0; c < C; ++c) buf[c] = silu_of(zr[c] * scale[c] + shift[c]) * mn[c];
+        silu_row(zr, scale, shift, buf, NULL, C);
+        for (long c = 0; c < C; ++c) buf[c] *= mn[c];
         float *out = z2 + (size_t)r * p->nseg * q;
         long lo = 0;
         for (long i = 0; i < p->nseg; ++i) {
             long hi = p->ends[i];
             for (long o = 0; o < q; ++o) {
                 const float *wo = p->w + (size_t)o * C;
-                float t[16] = {0.0f}, acc = 0.0f;
+                float acc = 0.0f;
+#if defined(__AVX512F__)
+                __m512 t = _mm512_setzero_ps();
+                for (long c = lo; c < hi; c += 16) {
+                    __mmask16 k = hi - c >= 16 ? (__mmask16)0xFFFF
+                                               : (__mmask16)((1u << (hi - c)) - 1u);
+                    t = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k, buf + c),
+                                        _mm512_maskz_loadu_ps(k, wo + c), t);
+                }
+                acc = _mm512_reduce_add_ps(t);
+#else
+                float t[16] = {0.0f};
                 long c = lo;
                 for (; c + 16 <= hi; c += 16)
                     for (int k = 0; k < 16; ++k) t[k] += buf[c + k] * wo[c + k];
                 for (; c < hi; ++c) acc += buf[c] * wo[c];
                 for (int k = 0; k < 16; ++k) acc += t[k];
+#endif
                 out[i * q + o] = add ? out[i * q + o] + acc : acc;
             }
             lo = hi;
@@ -283,7 +354,7 @@ void proj_back_rows(const float *restrict z, const float *restrict scale,
     long q = p->q;
     for (long r = r0; r < r1; ++r) {
         const float *zr = z + (size_t)r * C;
-        for (long c = 0; c < C; ++c) buf[c] = silu_of(zr[c] * scale[c] + shift[c]);
+        silu_row(zr, scale, shift, buf, NULL, C);
         const float *gr = p->gz2 + (size_t)r * p->nseg * q;
         float *tn = tt + (size_t)(r / p->hw) * q * C;
         long lo = 0;
@@ -292,7 +363,14 @@ void proj_back_rows(const float *restrict z, const float *restrict scale,
             for (long o = 0; o < q; ++o) {
                 float go = gr[i * q + o];
                 float *to = tn + (size_t)o * C;
-                for (long c = lo; c < hi; ++c) to[c] += go * buf[c];
+                long c = lo;
+#if defined(__AVX512F__)
+                __m512 g16 = _mm512_set1_ps(go);
+                for (; c + 16 <= hi; c += 16)
+                    _mm512_storeu_ps(to + c, _mm512_fmadd_ps(g16, _mm512_loadu_ps(buf + c),
+                                                             _mm512_loadu_ps(to + c)));
+#endif
+                for (; c < hi; ++c) to[c] += go * buf[c];
             }
             lo = hi;
         }
@@ -385,7 +463,7 @@ int silu_pool(const float *z, const float *scale, const float *shift, double *po
     int nt = NT_MAX();
     size_t n = (size_t)N * C;
     double *pp = (double *)calloc((size_t)nt * n, sizeof(double));
-    float *pt = (float *)calloc((size_t)nt * C, sizeof(float));
+    float *pt = (float *)calloc((size_t)nt * C * 2, sizeof(float));
     if (!pp || !pt) { free(pp); free(pt); return 1; }
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
@@ -396,8 +474,8 @@ int silu_pool(const float *z, const float *scale, const float *shift, double *po
 #pragma omp single
         used = k;
 #endif
-        silu_pool_rows(z, scale, shift, pp + (size_t)t * n, pt + (size_t)t * C, C, hw,
-                       R * t / k, R * (t + 1) / k);
+        silu_pool_rows(z, scale, shift, pp + (size_t)t * n, pt + (size_t)t * 2 * C,
+                       pt + (size_t)t * 2 * C + C, C, hw, R * t / k, R * (t + 1) / k);
     }
     for (int t = 0; t < used; ++t)
         for (size_t i = 0; i < n; ++i) pool[i] += pp[(size_t)t * n + i];
