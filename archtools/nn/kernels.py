@@ -611,6 +611,10 @@ int bnsilu_proj_backward(const float *gz2, const float *w, const long *ends, con
 """
 
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-std=c99", "-fno-math-errno", "-fopenmp"]
+_PREFERRED = ["-mprefer-vector-width=512"]
+"""Tried first: compilers otherwise vectorise with 256-bit registers on AVX-512 CPUs (the
+depthwise weight gradient runs ~20% faster with 512); where no 512-bit unit exists the
+flag changes nothing."""
 """``-fopenmp``: the library needs ``libgomp.so.1``, which the loader resolves to the copy torch
 has already loaded (its own OpenMP runtime: the kernels share torch's threads)."""
 _lock = threading.Lock()
@@ -641,16 +645,22 @@ def _compile() -> ctypes.CDLL:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc:
         raise RuntimeError("no C compiler found (set CC)")
-    key = hashlib.sha256("\n".join([_SOURCE, cc, *_FLAGS, _cpu_flags()]).encode()).hexdigest()
+    parts = [_SOURCE, cc, *_FLAGS, *_PREFERRED, _cpu_flags()]
+    key = hashlib.sha256("\n".join(parts).encode()).hexdigest()
     out = _cache_dir() / f"archtools_dw_{key[:16]}.so"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
             src, lib = Path(tmp) / "k.c", Path(tmp) / "k.so"
             src.write_text(_SOURCE)
-            proc = subprocess.run(
-                [cc, *_FLAGS, str(src), "-o", str(lib)], capture_output=True, text=True
-            )
+            proc = None
+            for extra in (_PREFERRED, []):  # a compiler without the preference: plain flags
+                proc = subprocess.run(
+                    [cc, *_FLAGS, *extra, str(src), "-o", str(lib)], capture_output=True, text=True
+                )
+                if proc.returncode == 0:
+                    break
+            assert proc is not None
             if proc.returncode != 0:
                 raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:500]}")
             os.replace(lib, out)  # atomic: a concurrent build leaves one complete file
