@@ -162,17 +162,26 @@ def _affine(gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> tuple[
 
 
 def _advance_running(parts: Sequence[BNPart], mean: Tensor, var: Tensor, count: int) -> None:
-    """Advance each part's running statistics by the batch ``mean`` and biased ``var``."""
+    """Advance each part's running statistics by the batch ``mean`` and biased ``var``.
+
+    ``(1 - momentum) * running + momentum * batch``, as ``BatchNorm2d`` computes it, for all
+    parts in two multi-tensor (``torch._foreach_*``) calls.
+    """
     momentum = bn_momentum(parts[0].bn)
     unbiased = var * (count / max(count - 1, 1))
+    running: list[Tensor] = []
+    batch: list[Tensor] = []
     off = 0
     for p in parts:
         k = p.hi - p.lo
         rm, rv = p.bn.running_mean, p.bn.running_var
         if rm is not None and rv is not None:
-            rm[p.lo : p.hi].mul_(1.0 - momentum).add_(mean[off : off + k], alpha=momentum)
-            rv[p.lo : p.hi].mul_(1.0 - momentum).add_(unbiased[off : off + k], alpha=momentum)
+            running += [rm[p.lo : p.hi], rv[p.lo : p.hi]]
+            batch += [mean[off : off + k], unbiased[off : off + k]]
         off += k
+    if running:
+        torch._foreach_mul_(running, 1.0 - momentum)
+        torch._foreach_add_(running, batch, alpha=momentum)
 
 
 def _dw(x4: Tensor, w: Tensor, stride: int) -> Tensor:
@@ -461,9 +470,10 @@ class LeanExpand(torch.autograd.Function):
                 blocks.append(b.addmm_(exc_rows[:, seg], w2i[:, wi:].t()))
                 off += wi
             z2 = torch.cat(blocks, dim=1)
-        for bn in {id(p.bn): p.bn for g in spec.groups for p in g}.values():
-            if bn.num_batches_tracked is not None:
-                bn.num_batches_tracked.add_(1)
+        bns = {id(p.bn): p.bn for g in spec.groups for p in g}.values()
+        tracked = [b.num_batches_tracked for b in bns if b.num_batches_tracked is not None]
+        if tracked:
+            torch._foreach_add_(tracked, 1)
         ctx.spec, ctx.shape, ctx.se = spec, (n, big_p, h, w, ho, wo), se
         kept = (xr,) if spec.recompute else (xr, z1r, c1r, dpr, dcr)
         ctx.save_for_backward(*kept, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, w1, *params)

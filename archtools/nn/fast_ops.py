@@ -126,13 +126,18 @@ def batch_norm_cat(
     y = F.batch_norm(z, mean, var, weight, bias, training, momentum, first.eps)
     if training and update_stats:
         sizes = [b.num_features for b in bns]
-        with torch.no_grad():
+        with torch.no_grad():  # multi-tensor ops: one call for all the modules
+            dst: list[Tensor] = []
+            src: list[Tensor] = []
             for b, m, v in zip(bns, mean.split(sizes), var.split(sizes), strict=True):
                 if b.running_mean is not None and b.running_var is not None:
-                    b.running_mean.copy_(m)
-                    b.running_var.copy_(v)
-                if b.num_batches_tracked is not None:
-                    b.num_batches_tracked.add_(1)
+                    dst += [b.running_mean, b.running_var]
+                    src += [m, v]
+            if dst:
+                torch._foreach_copy_(dst, src)
+            tracked = [b.num_batches_tracked for b in bns if b.num_batches_tracked is not None]
+            if tracked:
+                torch._foreach_add_(tracked, 1)
     return F.silu(y) if act else y
 
 
