@@ -67,7 +67,7 @@ from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.blocks import InvertedBottleneck, MixedLayer, Skip
-from archtools.nn.fast_lean import BNPart, LeanExpand, LeanSpec
+from archtools.nn.fast_lean import BNPart, LeanExpand, LeanSpec, LeanTail, TailSpec
 from archtools.nn.fast_ops import (
     CHANNELS_LAST,
     batch_norm_cat,
@@ -270,11 +270,13 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
     blocks = ch.blocks
     widths = [b.g1.width for b in blocks]
     gk = max(b.g1.kernel for b in blocks)
-    ends: dict[int, int] = {}
+    ends: dict[int, int] = {}  # cheap kernel -> end of its channel range (expansion half)
+    ends_by_count: dict[int, int] = {}  # cheap kernel -> candidates up to its range's end
     total = 0
-    for b, wi in zip(blocks, widths, strict=True):
+    for i, (b, wi) in enumerate(zip(blocks, widths, strict=True)):
         total += wi
         ends[b.g1.kernel] = total
+        ends_by_count[b.g2.kernel] = i + 1
 
     def cat(ts: list[Tensor]) -> Tensor:
         return torch.cat(ts) if len(ts) > 1 else ts[0]
@@ -322,7 +324,24 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
     )
     w1 = torch.cat([b.g1.primary.weight.flatten(1) for b in blocks])
     z2 = cast(Tensor, LeanExpand.apply(spec, x, w1, *params))
-    return _chunk_tail(ch, z2, w, True, True)
+    q = spec.q
+    g2 = [b.g2 for b in blocks]
+    tail = TailSpec(
+        q=q,
+        cheap_kernel=gk,
+        cheap_groups=tuple((q * blocks_to, kk) for kk, blocks_to in ends_by_count.items()),
+        eps=float(g2[0].primary_bn.eps),
+        groups=(
+            tuple(BNPart(g.primary_bn, 0, q) for g in g2),
+            tuple(BNPart(g.cheap_bn, 0, q) for g in g2),
+        ),
+    )
+    tail_params = [
+        cat([g.primary_bn.weight for g in g2]), cat([g.primary_bn.bias for g in g2]),
+        cat([pad(g.cheap.weight) for g in g2]),
+        cat([g.cheap_bn.weight for g in g2]), cat([g.cheap_bn.bias for g in g2]),
+    ]  # fmt: skip
+    return cast(Tensor, LeanTail.apply(tail, z2, w, *tail_params))
 
 
 class FastMixedLayer(MixedLayer):

@@ -542,3 +542,103 @@ class LeanExpand(torch.autograd.Function):
             None, g_x, g_w1,
             g_g1, g_b1, g_wc, g_gc, g_bc, g_wdp, g_wdc, g_gdp, g_bdp, g_gdc, g_bdc, *per_grads,
         )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TailSpec:
+    """Static description of one lean chunk tail (see :class:`LeanTail`).
+
+    Attributes:
+        q: Ghost-primary width of each candidate's projection (its output is ``2 q``).
+        cheap_kernel: kernel of the (padded) Ghost cheap conv.
+        cheap_groups: ``(end channel, true kernel)`` of the cheap conv's channel ranges.
+        eps: batch-norm epsilon.
+        groups: BN parts of the two normalised tensors (``z2``, ``c2``).
+    """
+
+    q: int
+    cheap_kernel: int
+    cheap_groups: tuple[tuple[int, int], ...]
+    eps: float
+    groups: tuple[tuple[BNPart, ...], ...]
+
+
+def _spread(w: Tensor, q: int) -> Tensor:
+    """(m q, q) matrix whose block i is ``w_i`` times the identity: ``t @ it`` sums the m
+    q-column blocks of ``t`` weighted by ``w`` (one product, no copy of ``t``)."""
+    return torch.kron(w[:, None], torch.eye(q, dtype=w.dtype, device=w.device))
+
+
+def _stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, Tensor]:
+    """Batch (mean, inverse std) of ``rows``; advances the parts' running statistics."""
+    if _native(rows):
+        return _native_stats(rows, parts, eps)
+    _, mean, invstd = _aten.native_batch_norm(rows, None, None, None, None, True, 0.0, eps)
+    _advance_running(parts, mean, invstd.pow(-2) - eps, rows.shape[0])
+    return mean, invstd
+
+
+def _norm(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
+    """``BN(rows)`` from given batch statistics, one pass."""
+    scale, shift = _affine(gamma, beta, mean, invstd)
+    return torch.addcmul(shift, rows, scale)
+
+
+class LeanTail(torch.autograd.Function):
+    """``z2 -> y``: the Ghost projections' BN, cheap conv and BN, and the weighted sum.
+
+    Inputs: ``spec``; ``z2`` (N, m q, Ho, Wo) channels-last (:class:`LeanExpand`'s output);
+    the candidates' weights ``w`` (m,); the BN parameters and the cheap conv weight
+    ``g2, b2, wc2, gc2, bc2`` of the m candidates side by side (``wc2`` zero-padded to
+    ``cheap_kernel``). Output: ``sum_i w_i [p2_i, c2_i]`` (N, 2 q, Ho, Wo) channels-last,
+    ``p2 = BN(z2)``, ``c2 = BN(cheap(p2))``. Keeps ``z2``, the cheap conv's raw output and
+    the statistics; the backward recomputes both normalisations (elementwise).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, spec: TailSpec, z2: Tensor, w: Tensor, *params: Tensor) -> Tensor:
+        g2, b2, wc2, gc2, bc2 = params
+        n, _, ho, wo = z2.shape
+        q = spec.q
+        z2r = to_rows(z2.contiguous(memory_format=CHANNELS_LAST))
+        m2, i2 = _stats(z2r, spec.groups[0], spec.eps)
+        p2 = _norm(z2r, g2, b2, m2, i2)
+        c2r = to_rows(_dw(from_rows(p2, n, ho, wo), wc2, 1))
+        mc, ic = _stats(c2r, spec.groups[1], spec.eps)
+        c2n = _norm(c2r, gc2, bc2, mc, ic)
+        bns = {id(p.bn): p.bn for g in spec.groups for p in g}.values()
+        tracked = [b.num_batches_tracked for b in bns if b.num_batches_tracked is not None]
+        if tracked:
+            torch._foreach_add_(tracked, 1)
+        k = _spread(w, q)
+        y = torch.cat([torch.mm(p2, k), torch.mm(c2n, k)], dim=1)
+        ctx.spec = spec
+        ctx.save_for_backward(z2r, c2r, m2, i2, mc, ic, w, *params)
+        return from_rows(y, n, ho, wo)
+
+    @staticmethod
+    def backward(ctx: Any, gy: Tensor) -> tuple[Tensor | None, ...]:
+        spec: TailSpec = ctx.spec
+        z2r, c2r, m2, i2, mc, ic, w, g2, b2, wc2, gc2, bc2 = ctx.saved_tensors
+        m, q = z2r.shape[1] // spec.q, spec.q
+        n, _, ho, wo = gy.shape
+        gyr = to_rows(gy.contiguous(memory_format=CHANNELS_LAST))
+        gp, gc = gyr[:, :q], gyr[:, q:]
+        p2 = _norm(z2r, g2, b2, m2, i2)
+        c2n = _norm(c2r, gc2, bc2, mc, ic)
+        # g_w[i] = sum over rows and o of gy[r, o] t[r, i q + o]: diagonals of t^T gy
+        g_w = (p2.t() @ gp).view(m, q, q).diagonal(dim1=1, dim2=2).sum(-1)
+        g_w += (c2n.t() @ gc).view(m, q, q).diagonal(dim1=1, dim2=2).sum(-1)
+        del c2n
+        kt = _spread(w, q).t()
+        g_c2, g_gc2, g_bc2 = _aten.native_batch_norm_backward(
+            torch.mm(gc, kt), c2r, gc2, None, None, mc, ic, True, spec.eps, [True, True, True]
+        )
+        g_p2c, g_wc2 = _cheap_back(from_rows(g_c2, n, ho, wo), from_rows(p2, n, ho, wo), wc2,
+                                   spec.cheap_groups)  # fmt: skip
+        del g_c2, p2
+        g_p2 = to_rows(g_p2c).addmm_(gp, kt)
+        g_z2, g_g2, g_b2 = _aten.native_batch_norm_backward(
+            g_p2, z2r, g2, None, None, m2, i2, True, spec.eps, [True, True, True]
+        )
+        return None, from_rows(g_z2, n, ho, wo), g_w, g_g2, g_b2, g_wc2, g_gc2, g_bc2
