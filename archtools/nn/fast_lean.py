@@ -54,7 +54,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -68,7 +68,6 @@ from archtools.nn.fast_ops import (
     bn_momentum,
     depthwise_weight_grad,
     from_rows,
-    seg_linear,
     to_rows,
 )
 
@@ -191,13 +190,26 @@ def _dw(x4: Tensor, w: Tensor, stride: int) -> Tensor:
 
 def _dw_back(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> tuple[Tensor, Tensor]:
     """(input gradient, weight gradient) of a depthwise conv, pad K // 2."""
+    k = w.shape[-1]
+    p = k // 2
+    gw = depthwise_weight_grad(g4, x4, k, stride, p)
+    return _dw_input_grad(g4, x4, w, stride), gw
+
+
+def _dw_input_grad(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> Tensor:
+    """Input gradient of a depthwise conv (pad K // 2), channels-last.
+
+    At stride 1 it is the forward conv of ``g4`` with the flipped kernel, which oneDNN runs
+    15-40% faster than its backward-data kernel (measured on this project's CPU).
+    """
     k, c = w.shape[-1], x4.shape[1]
     p = k // 2
+    if stride == 1:
+        return _dw(g4.contiguous(memory_format=CHANNELS_LAST), w.flip(-1, -2), 1)
     gx = _aten.convolution_backward(
         g4, x4, w, None, [stride] * 2, [p, p], [1, 1], False, [0, 0], c, [True, False, False]
     )[0]
-    gw = depthwise_weight_grad(g4, x4, k, stride, p)
-    return gx.contiguous(memory_format=CHANNELS_LAST), gw
+    return gx.contiguous(memory_format=CHANNELS_LAST)
 
 
 def _cheap_back(
@@ -213,18 +225,13 @@ def _cheap_back(
     k = w.shape[-1]
     if len(groups) == 1 or x4.dtype != torch.float32 or not kernels.available():
         return _dw_back(g4, x4, w, 1)
-    p = k // 2
-    gx = _aten.convolution_backward(
-        g4, x4, w, None, [1, 1], [p, p], [1, 1], False, [0, 0], x4.shape[1],
-        [True, False, False],
-    )[0]  # fmt: skip
     parts, lo = [], 0
     for hi, kk in groups:
         part = kernels.dw_weight_grad(g4, x4, kk, 1, kk // 2, (lo, hi))
         d = (k - kk) // 2
         parts.append(F.pad(part, [d, d, d, d]) if d else part)
         lo = hi
-    return gx.contiguous(memory_format=CHANNELS_LAST), torch.cat(parts)
+    return _dw_input_grad(g4, x4, w, 1), torch.cat(parts)
 
 
 def _native(rows: Tensor) -> bool:
@@ -264,6 +271,8 @@ Half = tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
 batch mean, batch inverse std."""
 HalfGrads = tuple[Tensor, Tensor, Tensor]
 """Gradients of a half: rows, gamma, beta."""
+SEBack = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, list[Tensor]]]
+"""Squeeze-Excite backward: factor gradients -> (pooled halves' gradients, parameters')."""
 FUSED_Q = 20
 """Projections with at most this many Ghost-primary outputs per candidate (``fpgnas-v1``
 layers 0-3, the large ones) run Squeeze-Excite scaling, projection and their backward in the
@@ -290,8 +299,8 @@ def _fused_back(
     gz2r: Tensor,
     halves: tuple[Half, Half],
     w2: Sequence[Tensor],
-    se_out: tuple[Tensor, Tensor],
-    se_in: tuple[Tensor, Tensor, list[Tensor]],
+    e_d: tuple[Tensor, Tensor],
+    se_back: SEBack,
     n: int,
 ) -> tuple[list[Tensor], HalfGrads, HalfGrads, Sequence[Tensor]]:
     """Backward of SE, projection and the halves' BN + SiLU in the native kernels.
@@ -310,25 +319,23 @@ def _fused_back(
         kernels.proj_backward(h[0], *aff, gz2r, se.ends, n)
         for h, aff in zip(halves, affs, strict=True)
     ]
-    e_d = [e.detach() for e in se_out]
     g_e = [(t * w).sum(1) for t, w in zip(prods, weights, strict=True)]
     g_w = [(t * e[:, None, :]).sum(0) for t, e in zip(prods, e_d, strict=True)]
-    ppg, pcg, sep = se_in
-    grads = torch.autograd.grad(list(se_out), [ppg, pcg, *sep], g_e)
+    g_pp, g_pc, g_se = se_back(g_e[0], g_e[1])
     hw = gz2r.shape[0] // n
     out = [
         kernels.bn_silu_backward(
             None, rows, gamma, beta, mean, invstd, proj=(gz2r, w, se.ends, e, gpool / hw)
         )
         for (rows, gamma, beta, mean, invstd), w, e, gpool in zip(
-            halves, weights, e_d, grads[:2], strict=True
+            halves, weights, e_d, (g_pp, g_pc), strict=True
         )
     ]  # fmt: skip
     g_w2, lo = [], 0
     for hi in se.ends.tolist():
         g_w2.append(torch.cat([g_w[0][:, lo:hi], g_w[1][:, lo:hi]], dim=1))
         lo = hi
-    return g_w2, out[0], out[1], grads[2:]
+    return g_w2, out[0], out[1], g_se
 
 
 def _unfused_back(
@@ -337,15 +344,14 @@ def _unfused_back(
     gz2r: Tensor,
     halves: tuple[Half, Half],
     w2: Sequence[Tensor],
-    se_out: tuple[Tensor, Tensor],
-    se_in: tuple[Tensor, Tensor, list[Tensor]],
+    e_d: tuple[Tensor, Tensor],
+    se_back: SEBack,
     n: int,
 ) -> tuple[list[Tensor], HalfGrads, HalfGrads, Sequence[Tensor]]:
     """:func:`_fused_back` with aten ops: activations recomputed, one GEMM per candidate."""
     rows_p = halves[0][0]
     big_p, hw = rows_p.shape[1], rows_p.shape[0] // n
     acts = [_act(*h).view(n, hw, big_p) for h in halves]
-    e_d = [e.detach() for e in se_out]
     excited = [(a * e[:, None, :]).view(-1, big_p) for a, e in zip(acts, e_d, strict=True)]
     g_w2: list[Tensor] = []
     blocks: list[list[Tensor]] = [[], []]
@@ -362,18 +368,17 @@ def _unfused_back(
     del blocks
     g_e = [(g * a).sum(1) for g, a in zip(g_x, acts, strict=True)]
     del acts
-    ppg, pcg, sep = se_in
-    grads = torch.autograd.grad(list(se_out), [ppg, pcg, *sep], g_e)
+    g_pp, g_pc, g_se = se_back(g_e[0], g_e[1])
     out = []
-    for g, e, gpool, h in zip(g_x, e_d, grads[:2], halves, strict=True):
+    for g, e, gpool, h in zip(g_x, e_d, (g_pp, g_pc), halves, strict=True):
         g_a = g.mul_(e[:, None, :]).add_(gpool[:, None, :] / hw).view(-1, big_p)
         out.append(_bn_act_back(g_a, *h, spec.eps))
         del g_a
-    return g_w2, out[0], out[1], grads[2:]
+    return g_w2, out[0], out[1], g_se
 
 
 class _SE:
-    """Squeeze-Excite of the candidates from the pooled halves (small tensors, autograd)."""
+    """Squeeze-Excite of the candidates from the pooled halves (small tensors, by hand)."""
 
     _cache: ClassVar[dict[tuple[tuple[int, ...], str], _SE]] = {}
 
@@ -402,15 +407,59 @@ class _SE:
         self.cat_order = torch.tensor(cat_order, device=device)
         self.ends = torch.tensor(widths).cumsum(0)  # the candidates' column ends in a half
 
-    def __call__(
+    def forward(
         self, pp: Tensor, pc: Tensor, params: Sequence[Tensor], reduced: Sequence[int]
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[Tensor, Tensor, tuple[Tensor, ...]]:
+        """SE factors (N, P) of both halves from the pooled halves, and what backward needs.
+
+        ``params``: per candidate ``reduce.weight (r, 2w), reduce.bias, expand.weight (2w,
+        r), expand.bias``.
+        """
         m = len(self.mids)
         wr, br, we, be = (list(params[j::4]) for j in range(4))
         pooled = torch.cat([pp, pc], dim=1).index_select(1, self.cat_order)
-        hid = F.silu(seg_linear(pooled, self.mids, wr[:m]) + torch.cat(br[:m]))
-        exc = torch.sigmoid(seg_linear(hid, list(reduced), we[:m]) + torch.cat(be[:m]))
-        return exc.index_select(1, self.idx_p), exc.index_select(1, self.idx_c)
+        a1 = _seg_mm(pooled, self.mids, wr[:m], transpose=True).add_(torch.cat(br[:m]))
+        hid = F.silu(a1)
+        exc = _seg_mm(hid, reduced, we[:m], transpose=True).add_(torch.cat(be[:m])).sigmoid_()
+        saved = (pooled, a1, hid, exc)
+        return exc.index_select(1, self.idx_p), exc.index_select(1, self.idx_c), saved
+
+    def backward(
+        self,
+        g_ep: Tensor,
+        g_ec: Tensor,
+        saved: Sequence[Tensor],
+        params: Sequence[Tensor],
+        reduced: Sequence[int],
+    ) -> tuple[Tensor, Tensor, list[Tensor]]:
+        """Gradients of the pooled halves and of ``params`` (same order) from the factors'."""
+        pooled, a1, hid, exc = saved
+        m = len(self.mids)
+        wr, we = list(params[0::4]), list(params[2::4])
+        g_exc = torch.cat([g_ep, g_ec], dim=1).index_select(1, self.cat_order)
+        g_a2 = g_exc.mul_(exc * (1.0 - exc))  # sigmoid'
+        s1 = torch.sigmoid(a1)
+        g_hid = _seg_mm(g_a2, self.mids, we[:m])
+        g_a1 = g_hid.mul_(s1 * (1.0 + a1 * (1.0 - s1)))  # silu'
+        g_pooled = _seg_mm(g_a1, list(reduced), wr[:m])
+        grads: list[Tensor] = []
+        o2 = o1 = 0
+        for mid, r in zip(self.mids, reduced, strict=True):
+            ga2, ga1 = g_a2[:, o2 : o2 + mid], g_a1[:, o1 : o1 + r]
+            grads += [ga1.t() @ pooled[:, o2 : o2 + mid], ga1.sum(0),
+                      ga2.t() @ hid[:, o1 : o1 + r], ga2.sum(0)]  # fmt: skip
+            o2, o1 = o2 + mid, o1 + r
+        return g_pooled.index_select(1, self.idx_p), g_pooled.index_select(1, self.idx_c), grads
+
+
+def _seg_mm(
+    x: Tensor, sizes: Sequence[int], weights: Sequence[Tensor], transpose: bool = False
+) -> Tensor:
+    """``cat_i(x_i @ W_i)`` (or ``W_i^T``) over the column segments ``x_i`` of ``x``."""
+    parts = x.split(list(sizes), dim=1)
+    return torch.cat(
+        [xi @ (wi.t() if transpose else wi) for xi, wi in zip(parts, weights, strict=True)], dim=1
+    )
 
 
 class LeanExpand(torch.autograd.Function):
@@ -451,7 +500,7 @@ class LeanExpand(torch.autograd.Function):
             mdc, idc = _native_stats(dcr, groups[3], eps)
             aff_p, aff_c = _affine(gdp, bdp, mdp, idp), _affine(gdc, bdc, mdc, idc)
             pp, pc = kernels.silu_pool(dpr, *aff_p, n), kernels.silu_pool(dcr, *aff_c, n)
-            ep, ec = se(pp, pc, se_params, spec.reduced)
+            ep, ec, se_saved = se.forward(pp, pc, se_params, spec.reduced)
             w_p, w_c = _halves(spec.widths, w2)
             z2 = kernels.proj_forward(dpr, *aff_p, ep, w_p, se.ends)
             kernels.proj_forward(dcr, *aff_c, ec, w_c, se.ends, out=z2)
@@ -460,7 +509,7 @@ class LeanExpand(torch.autograd.Function):
             ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps)
             ap, ac = ap.view(n, ho * wo, big_p), ac.view(n, ho * wo, big_p)
             pp, pc = ap.mean(1), ac.mean(1)
-            ep, ec = se(pp, pc, se_params, spec.reduced)
+            ep, ec, se_saved = se.forward(pp, pc, se_params, spec.reduced)
             exp_rows = ap.mul_(ep[:, None, :]).view(-1, big_p)
             exc_rows = ac.mul_(ec[:, None, :]).view(-1, big_p)
             blocks, off = [], 0
@@ -476,7 +525,8 @@ class LeanExpand(torch.autograd.Function):
             torch._foreach_add_(tracked, 1)
         ctx.spec, ctx.shape, ctx.se = spec, (n, big_p, h, w, ho, wo), se
         kept = (xr,) if spec.recompute else (xr, z1r, c1r, dpr, dcr)
-        ctx.save_for_backward(*kept, m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, w1, *params)
+        ctx.save_for_backward(*kept, m1, i1, mc, ic, mdp, idp, mdc, idc, ep, ec, *se_saved, w1,
+                              *params)  # fmt: skip
         return from_rows(z2, n, ho, wo)
 
     @staticmethod
@@ -486,8 +536,8 @@ class LeanExpand(torch.autograd.Function):
         s = spec.stride
         saved = ctx.saved_tensors
         k = 1 if spec.recompute else 5
-        m1, i1, mc, ic, mdp, idp, mdc, idc, pp, pc, w1 = saved[k : k + 11]
-        params = saved[k + 11 :]
+        m1, i1, mc, ic, mdp, idp, mdc, idc, ep, ec = saved[k : k + 10]
+        se_saved, w1, params = saved[k + 10 : k + 14], saved[k + 14], saved[k + 15 :]
         g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
         xr = saved[0]
         prim4 = cheap4 = None
@@ -504,15 +554,17 @@ class LeanExpand(torch.autograd.Function):
         se_params = [t for i in range(m) for t in per[5 * i : 5 * i + 4]]
         w2 = per[4::5]
         gz2r = to_rows(gz2.contiguous(memory_format=CHANNELS_LAST))
-        # Squeeze-Excite recomputed with autograd on the pooled vectors (small tensors)
-        with torch.enable_grad():
-            ppg, pcg = pp.detach().requires_grad_(), pc.detach().requires_grad_()
-            sep = [t.detach().requires_grad_() for t in se_params]
-            ep, ec = ctx.se(ppg, pcg, sep, spec.reduced)
         halves = ((dpr, gdp, bdp, mdp, idp), (dcr, gdc, bdc, mdc, idc))
         project_back = _fused_back if _fused(spec, dpr) else _unfused_back
         g_w2, (g_dp, g_gdp, g_bdp), (g_dc, g_gdc, g_bdc), g_se = project_back(
-            spec, ctx.se, gz2r, halves, w2, (ep, ec), (ppg, pcg, sep), n
+            spec,
+            ctx.se,
+            gz2r,
+            halves,
+            w2,
+            (ep, ec),
+            lambda g_ep, g_ec: ctx.se.backward(g_ep, g_ec, se_saved, se_params, spec.reduced),
+            n,
         )
         del halves, dpr, dcr
         # main depthwise conv of both halves
