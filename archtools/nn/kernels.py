@@ -395,8 +395,13 @@ void bnsilu_apply_rows(float *restrict gz, const float *restrict z,
 #ifdef _OPENMP
 #include <omp.h>
 #define NT_MAX() (par ? omp_get_max_threads() : 1)
+/* inside a parallel region: this thread's index t among k; the team size recorded once */
+#define THREAD_ID(t, k) int t = omp_get_thread_num(), k = omp_get_num_threads()
+#define RECORD_TEAM(used, k) _Pragma("omp single") used = (k)
 #else
 #define NT_MAX() 1
+#define THREAD_ID(t, k) int t = 0, k = 1
+#define RECORD_TEAM(used, k) used = (k)
 #endif
 
 static void add_parts(float *dst, const float *parts, int nt, size_t n) {
@@ -415,12 +420,8 @@ int dw_wgrad(const float *x, const float *g, float *acc, long N, long H, long W,
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#pragma omp single
-        used = k;
-#endif
+        THREAD_ID(t, k);
+        RECORD_TEAM(used, k);
         dw_wgrad_rows(x, g, parts + (size_t)t * n, N, H, W, C, L, Ho, Wo, K, S, P,
                       rows * t / k, rows * (t + 1) / k);
     }
@@ -438,12 +439,8 @@ int bn_stats(const float *z, double *s, double *sq, long R, long C, long par)
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#pragma omp single
-        used = k;
-#endif
+        THREAD_ID(t, k);
+        RECORD_TEAM(used, k);
         size_t o = (size_t)t * 2 * C;
         bn_stats_rows(z, z, ps + o, ps + o + C, pt + o, pt + o + C, C,
                       R * t / k, R * (t + 1) / k);
@@ -468,12 +465,8 @@ int silu_pool(const float *z, const float *scale, const float *shift, double *po
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#pragma omp single
-        used = k;
-#endif
+        THREAD_ID(t, k);
+        RECORD_TEAM(used, k);
         silu_pool_rows(z, scale, shift, pp + (size_t)t * n, pt + (size_t)t * 2 * C,
                        pt + (size_t)t * 2 * C + C, C, hw, R * t / k, R * (t + 1) / k);
     }
@@ -491,10 +484,7 @@ int proj_forward(const float *z, const float *scale, const float *shift, const f
     int nt = NT_MAX(), fail = 0;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#endif
+        THREAD_ID(t, k);
         float *buf = (float *)malloc((size_t)C * sizeof(float));
         if (buf) proj_fwd_rows(z, scale, shift, &p, z2, buf, C, add, R * t / k, R * (t + 1) / k);
         else fail = 1;
@@ -515,12 +505,8 @@ int proj_backward(const float *z, const float *scale, const float *shift, const 
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#pragma omp single
-        used = k;
-#endif
+        THREAD_ID(t, k);
+        RECORD_TEAM(used, k);
         float *buf = (float *)malloc((size_t)C * sizeof(float));
         if (buf) proj_back_rows(z, scale, shift, &p, parts + (size_t)t * n, buf, C,
                                 R * t / k, R * (t + 1) / k);
@@ -538,10 +524,7 @@ int silu_affine(const float *z, float *a, const float *scale, const float *shift
     int nt = NT_MAX();
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#endif
+        THREAD_ID(t, k);
         silu_affine_rows(z, a, scale, shift, C, R * t / k, R * (t + 1) / k);
     }
     return 0;
@@ -559,12 +542,8 @@ static int bnsilu_backward_p(const float *ga, const proj_t *proj, const float *z
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
-        int t = 0, k = 1;
-#ifdef _OPENMP
-        t = omp_get_thread_num(); k = omp_get_num_threads();
-#pragma omp single
-        used = k;
-#endif
+        THREAD_ID(t, k);
+        RECORD_TEAM(used, k);
         long r0 = R * t / k, r1 = R * (t + 1) / k;
         bnsilu_reduce_rows(ga, proj, z, scale, shift, mean, gz, ps + (size_t)t * 2 * C,
                            ps + (size_t)t * 2 * C + C, C, r0, r1);
