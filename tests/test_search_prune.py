@@ -32,14 +32,15 @@ PRUNE: dict[str, Any] = {
     "num_threads": 1, "progress": False, "candidates": ["k3_e1_g3", "k5_e3_g5", "skip"],
     "fusions": ["simple"], "steps": 10, "checkpoint_every": 3, "flops_unit": "budget",
     "lambda_start": 50.0, "lambda_end": 50.0, "lr_arch_start": 0.4, "lr_arch_end": 0.4,
-    "budget_fraction": 0.1, "prune_threshold": 0.3, "prune_patience": 2,
+    "budget_fraction": 0.1, "prune_threshold": 0.3, "prune_patience": 1,
 }  # fmt: skip
 """At 32 x 32 and batch 2 the deep layers normalise two values per channel, so float32
 rounding moves this search's gates by up to ~20% (float32 against float64 gradients: 0.20 for
-the plain autograd layer, 0.13 for the lean one). A budget of 10% and an architecture learning
-rate of 0.4 make the pruning decisive whatever the summation order: with every `activations`
-mode the first candidates are pruned at step 5 (before the step-6 checkpoint) and the last
-by step 7."""
+the plain autograd layer, 0.13 for the lean one), and at an architecture learning rate of 0.4
+the gates oscillate: a gate under the threshold at one step can be back above it at the next,
+depending on the summation order. A budget of 10% and a patience of one step make the pruning
+decisive whatever that order: with every `activations` mode and with the naive layers, 10-22
+candidates are pruned at step 4 (before the step-6 checkpoint) and they stay pruned."""
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +152,7 @@ def test_pruned_blocks_are_not_executed(pruned: Search) -> None:
 def test_resume_restores_the_pruner_bit_exactly(pruned: Search, tmp_path: Path) -> None:
     run = tmp_path / "faulted"
     # a NaN at step 8 stops the run; the last good checkpoint (step 6) already holds pruned
-    # candidates (pruned at step 5)
+    # candidates (pruned at step 4)
     with pytest.raises(ArchtoolsFailure):
         run_search(build_search_config({**PRUNE, "fault_nan_at_step": 8}), run)
     ck = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
