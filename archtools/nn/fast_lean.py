@@ -68,6 +68,7 @@ from archtools.nn.fast_ops import (
     bn_momentum,
     depthwise_weight_grad,
     from_rows,
+    seg_mm,
     to_rows,
 )
 
@@ -418,9 +419,9 @@ class _SE:
         m = len(self.mids)
         wr, br, we, be = (list(params[j::4]) for j in range(4))
         pooled = torch.cat([pp, pc], dim=1).index_select(1, self.cat_order)
-        a1 = _seg_mm(pooled, self.mids, wr[:m], transpose=True).add_(torch.cat(br[:m]))
+        a1 = seg_mm(pooled, self.mids, wr[:m], transpose=True).add_(torch.cat(br[:m]))
         hid = F.silu(a1)
-        exc = _seg_mm(hid, reduced, we[:m], transpose=True).add_(torch.cat(be[:m])).sigmoid_()
+        exc = seg_mm(hid, reduced, we[:m], transpose=True).add_(torch.cat(be[:m])).sigmoid_()
         saved = (pooled, a1, hid, exc)
         return exc.index_select(1, self.idx_p), exc.index_select(1, self.idx_c), saved
 
@@ -439,9 +440,9 @@ class _SE:
         g_exc = torch.cat([g_ep, g_ec], dim=1).index_select(1, self.cat_order)
         g_a2 = g_exc.mul_(exc * (1.0 - exc))  # sigmoid'
         s1 = torch.sigmoid(a1)
-        g_hid = _seg_mm(g_a2, self.mids, we[:m])
+        g_hid = seg_mm(g_a2, self.mids, we[:m])
         g_a1 = g_hid.mul_(s1 * (1.0 + a1 * (1.0 - s1)))  # silu'
-        g_pooled = _seg_mm(g_a1, list(reduced), wr[:m])
+        g_pooled = seg_mm(g_a1, list(reduced), wr[:m])
         grads: list[Tensor] = []
         o2 = o1 = 0
         for mid, r in zip(self.mids, reduced, strict=True):
@@ -450,16 +451,6 @@ class _SE:
                       ga2.t() @ hid[:, o1 : o1 + r], ga2.sum(0)]  # fmt: skip
             o2, o1 = o2 + mid, o1 + r
         return g_pooled.index_select(1, self.idx_p), g_pooled.index_select(1, self.idx_c), grads
-
-
-def _seg_mm(
-    x: Tensor, sizes: Sequence[int], weights: Sequence[Tensor], transpose: bool = False
-) -> Tensor:
-    """``cat_i(x_i @ W_i)`` (or ``W_i^T``) over the column segments ``x_i`` of ``x``."""
-    parts = x.split(list(sizes), dim=1)
-    return torch.cat(
-        [xi @ (wi.t() if transpose else wi) for xi, wi in zip(parts, weights, strict=True)], dim=1
-    )
 
 
 class LeanExpand(torch.autograd.Function):

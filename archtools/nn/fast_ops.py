@@ -217,6 +217,21 @@ def depthwise_conv(x: Tensor, weight: Tensor, stride: int) -> Tensor:
     return out
 
 
+def seg_mm(
+    x: Tensor, sizes: Sequence[int], weights: Sequence[Tensor], transpose: bool = False
+) -> Tensor:
+    """``cat_i(x_i @ W_i)`` (``W_i^T`` with ``transpose``) over the column segments ``x_i``.
+
+    Example:
+        >>> seg_mm(torch.ones(1, 3), [1, 2], [torch.ones(1, 2), torch.ones(2, 1)])
+        tensor([[1., 1., 2.]])
+    """
+    parts = x.split(list(sizes), dim=1)
+    return torch.cat(
+        [xi @ (wi.t() if transpose else wi) for xi, wi in zip(parts, weights, strict=True)], dim=1
+    )
+
+
 class _SegLinear(torch.autograd.Function):
     """Rows (R, sum m_i) times block-diagonal [W_i^T]: (R, sum o_i), one GEMM per segment."""
 
@@ -224,8 +239,7 @@ class _SegLinear(torch.autograd.Function):
     def forward(ctx: Any, x: Tensor, sizes: list[int], *weights: Tensor) -> Tensor:
         ctx.save_for_backward(x, *weights)
         ctx.sizes = sizes
-        parts = x.split(sizes, dim=1)
-        return torch.cat([xi @ wi.t() for xi, wi in zip(parts, weights, strict=True)], dim=1)
+        return seg_mm(x, sizes, weights, transpose=True)
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
@@ -234,7 +248,7 @@ class _SegLinear(torch.autograd.Function):
         gs = grad.split([w.shape[0] for w in weights], dim=1)
         gx = None
         if ctx.needs_input_grad[0]:
-            gx = torch.cat([gi @ wi for gi, wi in zip(gs, weights, strict=True)], dim=1)
+            gx = seg_mm(grad, [w.shape[0] for w in weights], weights)
         gws = [
             gi.t() @ xi if ctx.needs_input_grad[2 + j] else None
             for j, (gi, xi) in enumerate(zip(gs, xs, strict=True))
