@@ -20,14 +20,16 @@ The depthwise weight gradient on CPU goes through :func:`~archtools.nn.fast_ops.
 K = 3). What a training step keeps for its backward pass is set by ``checkpoint``:
 
 - ``"lean"`` (the default; CPU training steps): each chunk is one
-  :class:`~archtools.nn.fast_lean.LeanExpand` with a hand-written backward that keeps only
-  the raw outputs of its convolutions and recomputes each BN + SiLU from them (no matrix
-  product runs twice, no copy of the expansion is made). A chunk whose expanded tensor
-  exceeds ``checkpoint_mb`` (default 16 MiB: the 64x64 layers 0 and 1 at 128x128 input)
-  keeps only its expansion's 1x1 output; its backward recomputes the three depthwise convs
-  from it (a quarter of the memory for about a tenth of the chunk's step time, where a
-  whole recomputation of the chunk would cost its forward again). On other devices (and
-  for odd widths, which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
+  :class:`~archtools.nn.fast_lean.LeanExpand` (expansion, depthwise convs, Squeeze-Excite,
+  projection 1x1) and one :class:`~archtools.nn.fast_lean.LeanTail` (the projection's BN,
+  cheap conv and BN, the weighted sum), each with a hand-written backward that keeps only
+  the raw outputs of its convolutions and recomputes each BN (+ SiLU) from them (no copy of
+  the expansion is made). A chunk whose expanded tensor exceeds ``checkpoint_mb`` (default
+  16 MiB: the 64x64 layers 0 and 1 at 128x128 input) keeps only its input; its backward
+  recomputes the expansion 1x1 and the three depthwise convs from it, but not the
+  statistics, Squeeze-Excite or projection, which a whole recomputation would redo
+  (``reports/bench-supernet.md`` measures both). On other devices (and for odd widths,
+  which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
 - ``"all"``: every chunk under activation checkpointing of the autograd path (only its
   input is kept; its forward is recomputed), a chunk whose expanded tensor exceeds
   ``split_mb`` (default 4 MiB) in pieces of consecutive candidates, so that the backward
