@@ -116,10 +116,34 @@ class LeanSpec:
     recompute: bool = False
 
 
-def _pre(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
-    """``BN(rows)`` from given batch statistics: one elementwise pass (the backward's recompute)."""
+def _stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, Tensor]:
+    """Batch (mean, inverse std) of ``rows``; advances the parts' running statistics.
+
+    On CPU float32 with the native kernels (:mod:`archtools.nn.kernels`) one statistics
+    pass; otherwise aten's batch-norm kernel. Either way the running statistics then advance
+    as ``BatchNorm2d.forward`` does (unbiased variance,
+    :func:`~archtools.nn.fast_ops.bn_momentum`).
+    """
+    if _native(rows):
+        mean, var = kernels.bn_stats(rows)
+        invstd = torch.rsqrt(var + eps)
+    else:
+        _, mean, invstd = _aten.native_batch_norm(rows, None, None, None, None, True, 0.0, eps)
+        var = invstd.pow(-2) - eps
+    _advance_running(parts, mean, var, rows.shape[0])
+    return mean, invstd
+
+
+def _affine(gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> tuple[Tensor, Tensor]:
+    """(scale, shift) of a batch norm with the given statistics."""
     scale = gamma * invstd
-    return torch.addcmul(beta - mean * scale, rows, scale)
+    return scale, beta - mean * scale
+
+
+def _norm(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
+    """``BN(rows)`` from given batch statistics, one elementwise pass."""
+    scale, shift = _affine(gamma, beta, mean, invstd)
+    return torch.addcmul(shift, rows, scale)
 
 
 def _bn_act(
@@ -129,36 +153,13 @@ def _bn_act(
     parts: Sequence[BNPart],
     eps: float,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """``silu(BN(rows))`` with batch statistics; advances the parts' running statistics.
-
-    On float32 with the native kernels (:mod:`archtools.nn.kernels`): one statistics pass
-    (:func:`_native_stats`) and one fused normalise + SiLU pass; otherwise aten's batch-norm
-    kernel and a SiLU. Either way the running statistics then advance as
-    ``BatchNorm2d.forward`` does (unbiased variance, :func:`~archtools.nn.fast_ops.bn_momentum`).
+    """``silu(BN(rows))`` with batch statistics (:func:`_stats`), and those statistics.
 
     Returns:
         (activation, batch mean, batch inverse standard deviation).
     """
-    if _native(rows):
-        mean, invstd = _native_stats(rows, parts, eps)
-        scale = gamma * invstd
-        return kernels.silu_affine(rows, scale, beta - mean * scale), mean, invstd
-    pre, mean, invstd = _aten.native_batch_norm(rows, gamma, beta, None, None, True, 0.0, eps)
-    _advance_running(parts, mean, invstd.pow(-2) - eps, rows.shape[0])
-    return F.silu(pre, inplace=True), mean, invstd
-
-
-def _native_stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, Tensor]:
-    """Batch (mean, inverse std) of float32 ``rows`` (native kernel); advances the running ones."""
-    mean, var = kernels.bn_stats(rows)
-    _advance_running(parts, mean, var, rows.shape[0])
-    return mean, torch.rsqrt(var + eps)
-
-
-def _affine(gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> tuple[Tensor, Tensor]:
-    """(scale, shift) of a batch norm with the given statistics."""
-    scale = gamma * invstd
-    return scale, beta - mean * scale
+    mean, invstd = _stats(rows, parts, eps)
+    return _act(rows, gamma, beta, mean, invstd), mean, invstd
 
 
 def _advance_running(parts: Sequence[BNPart], mean: Tensor, var: Tensor, count: int) -> None:
@@ -242,10 +243,9 @@ def _native(rows: Tensor) -> bool:
 
 def _act(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
     """``silu(BN(rows))`` from given batch statistics (the backward's recompute)."""
-    scale, shift = _affine(gamma, beta, mean, invstd)
     if _native(rows):
-        return kernels.silu_affine(rows, scale, shift)
-    return F.silu(torch.addcmul(shift, rows, scale))
+        return kernels.silu_affine(rows, *_affine(gamma, beta, mean, invstd))
+    return F.silu(_norm(rows, gamma, beta, mean, invstd))
 
 
 def _bn_act_back(
@@ -260,7 +260,7 @@ def _bn_act_back(
     """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics."""
     if _native(rows):
         return kernels.bn_silu_backward(ga, rows, gamma, beta, mean, invstd)
-    gy = _aten.silu_backward(ga, _pre(rows, gamma, beta, mean, invstd))
+    gy = _aten.silu_backward(ga, _norm(rows, gamma, beta, mean, invstd))
     gz, gg, gb = _aten.native_batch_norm_backward(
         gy, rows, gamma, None, None, mean, invstd, True, eps, [True, True, True]
     )
@@ -487,8 +487,8 @@ class LeanExpand(torch.autograd.Function):
         dpr, dcr = to_rows(dp), to_rows(dc)
         se = _SE.of(spec.widths, x.device)
         if _fused(spec, dpr):  # SE scale and projection in the kernels: a_p, a_c never stored
-            mdp, idp = _native_stats(dpr, groups[2], eps)
-            mdc, idc = _native_stats(dcr, groups[3], eps)
+            mdp, idp = _stats(dpr, groups[2], eps)
+            mdc, idc = _stats(dcr, groups[3], eps)
             aff_p, aff_c = _affine(gdp, bdp, mdp, idp), _affine(gdc, bdc, mdc, idc)
             pp, pc = kernels.silu_pool(dpr, *aff_p, n), kernels.silu_pool(dcr, *aff_c, n)
             ep, ec, se_saved = se.forward(pp, pc, se_params, spec.reduced)
@@ -610,21 +610,6 @@ def _spread(w: Tensor, q: int) -> Tensor:
     """(m q, q) matrix whose block i is ``w_i`` times the identity: ``t @ it`` sums the m
     q-column blocks of ``t`` weighted by ``w`` (one product, no copy of ``t``)."""
     return torch.kron(w[:, None], torch.eye(q, dtype=w.dtype, device=w.device))
-
-
-def _stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, Tensor]:
-    """Batch (mean, inverse std) of ``rows``; advances the parts' running statistics."""
-    if _native(rows):
-        return _native_stats(rows, parts, eps)
-    _, mean, invstd = _aten.native_batch_norm(rows, None, None, None, None, True, 0.0, eps)
-    _advance_running(parts, mean, invstd.pow(-2) - eps, rows.shape[0])
-    return mean, invstd
-
-
-def _norm(rows: Tensor, gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> Tensor:
-    """``BN(rows)`` from given batch statistics, one pass."""
-    scale, shift = _affine(gamma, beta, mean, invstd)
-    return torch.addcmul(shift, rows, scale)
 
 
 class LeanTail(torch.autograd.Function):
