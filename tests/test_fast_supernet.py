@@ -132,6 +132,32 @@ def test_lean_backward_float64_equals_naive(layer: int) -> None:
     assert tracked == {1}
 
 
+@pytest.mark.parametrize(("layer", "dtype"), [(1, torch.float64), (9, torch.float64),
+                                              (13, torch.float64), (9, torch.float32)])
+def test_merged_chunk_equals_naive(layer: int, dtype: torch.dtype) -> None:
+    """Small inputs: all candidates as one chunk, depthwise kernels 3 and 5 padded to 7."""
+    naive, lean = _pair(layer, list(CANDIDATE_NAMES), checkpoint="lean")
+    naive.to(dtype)
+    lean.to(dtype)
+    x = torch.randn(3, LAYERS[layer].cin, 5, 6, dtype=dtype)
+    assert len(lean.chunks()) == 3 and lean.merge_px >= 30
+    assert len(lean._chunks_for(x)) == 1  # merged: 30 pixels
+    (merged,) = lean._chunks_for(x)
+    assert {b.dw.kernel_size[0] for b in merged.blocks} == {3, 5, 7}
+    alpha = torch.rand(19, dtype=dtype) + 0.5
+    y0, g0 = _step(naive, x, alpha, lambda a: a * a)
+    y1, g1 = _step(lean, x, alpha, lambda a: a * a)
+    if dtype == torch.float64:
+        _close([y0, *g0], [y1, *g1], rtol=1e-10, atol=1e-11)
+    else:  # the native ranged weight gradients of the padded kernels
+        _close([y0, *g0], [y1, *g1], rtol=1e-3, atol=1e-4)
+    _buffers_close(naive, lean)
+    lean.merge_px = 0  # never merged: the three chunks of the same step
+    assert len(lean._chunks_for(x)) == 3
+    y2, g2 = _step(lean, x, alpha, lambda a: a * a)
+    _close([y1, *g1], [y2, *g2], rtol=1e-4, atol=1e-5)
+
+
 def _saved_bytes(mod: nn.Module, x: Tensor, w: Tensor) -> int:
     """Bytes the autograd graph of ``mod(x, w)`` keeps for its backward pass."""
     total = [0]

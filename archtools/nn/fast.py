@@ -15,6 +15,9 @@ candidates are taken in chunks of equal depthwise kernel K (at most 6 per layer:
 5. the weighted sum over the chunk is one contraction; identity residuals are added once,
    times the sum of their weights.
 
+On small inputs (at most :data:`MERGE_PX` pixels, lean training steps) the three chunks of a
+layer run as one, the depthwise kernels 3 and 5 zero-padded to 7.
+
 The depthwise weight gradient on CPU goes through :func:`~archtools.nn.fast_ops.depthwise_conv`
 (a native C kernel, :mod:`archtools.nn.kernels`, for K > 3; oneDNN's depthwise kernel for
 K = 3). What a training step keeps for its backward pass is set by ``checkpoint``:
@@ -89,6 +92,13 @@ DEFAULT_CHECKPOINT_MB = 16.0
 DEFAULT_CHECKPOINT: CheckpointMode = "lean"
 """``auto`` checkpoints a chunk whose expanded tensor (N x sum of mids x H x W floats at the
 layer input) exceeds this many MiB."""
+MERGE_PX = 64
+"""Lean training steps run all inverted-bottleneck candidates of a layer as ONE chunk (the
+depthwise kernels 3 and 5 zero-padded to 7) when the layer's input has at most this many
+pixels (8x8; at 128x128 input, layers 5-15). There each op costs more in its fixed overhead
+than in its arithmetic: one chunk instead of three is a third of the calls for 1.8x the
+(small) main depthwise arithmetic; the depthwise weight gradients are still computed per
+true kernel. ``reports/bench-supernet.md`` measures it."""
 DEFAULT_SPLIT_MB: float | None = 4.0
 """Finer recomputation: a checkpointed chunk whose expanded tensor exceeds this many MiB is
 run as several checkpointed pieces (consecutive candidates, each piece under the limit where
@@ -253,6 +263,25 @@ def _chunk_tail(ch: _Chunk, z2: Tensor, w: Tensor, training: bool, update: bool)
     return torch.cat([ysum[0], ysum[1][:, : g2[0].cout - q]], dim=1)
 
 
+def _runs(kernels: Sequence[int], widths: Sequence[int]) -> tuple[tuple[int, int], ...]:
+    """``(end channel, kernel)`` of the consecutive runs of equal kernels over side-by-side
+    channel ranges of ``widths``.
+
+    Example:
+        >>> _runs([3, 3, 5, 3], [2, 4, 2, 1])
+        ((6, 3), (8, 5), (9, 3))
+    """
+    runs: list[tuple[int, int]] = []
+    end = 0
+    for k, wd in zip(kernels, widths, strict=True):
+        end += wd
+        if runs and runs[-1][1] == k:
+            runs[-1] = (end, k)
+        else:
+            runs.append((end, k))
+    return tuple(runs)
+
+
 def _lean_ok(ch: _Chunk) -> bool:
     """Whether :class:`~archtools.nn.fast_lean.LeanExpand` covers the chunk (even widths)."""
     return all(b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width for b in ch.blocks)
@@ -261,30 +290,28 @@ def _lean_ok(ch: _Chunk) -> bool:
 def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = False) -> Tensor:
     """:func:`_chunk_forward` in training, through the lean hand-written backward.
 
-    The candidates are taken in the order of their Ghost cheap kernel, so that each cheap
-    kernel is one channel range of the (zero-padded) cheap conv. ``recompute``: keep only
-    the expansion's 1x1 output; the backward recomputes the depthwise convs from it.
+    The candidates are taken in the order of their depthwise kernel, then of their Ghost
+    cheap kernel, so that each kernel is one channel range (or a few) of the zero-padded
+    convs; a merged chunk (:attr:`FastMixedLayer.merge_px`) holds several depthwise
+    kernels. ``recompute``: keep only the chunk's input; the backward recomputes the
+    convolutions from it.
     """
-    order = sorted(range(len(ch.blocks)), key=lambda i: ch.blocks[i].g1.kernel)
+    order = sorted(
+        range(len(ch.blocks)), key=lambda i: (_k(ch.blocks[i].dw), ch.blocks[i].g1.kernel)
+    )
     if order != list(range(len(ch.blocks))):
         ch = _Chunk(tuple(ch.positions[i] for i in order), tuple(ch.blocks[i] for i in order))
         w = w[order]
     blocks = ch.blocks
     widths = [b.g1.width for b in blocks]
     gk = max(b.g1.kernel for b in blocks)
-    ends: dict[int, int] = {}  # cheap kernel -> end of its channel range (expansion half)
-    ends_by_count: dict[int, int] = {}  # cheap kernel -> candidates up to its range's end
-    total = 0
-    for i, (b, wi) in enumerate(zip(blocks, widths, strict=True)):
-        total += wi
-        ends[b.g1.kernel] = total
-        ends_by_count[b.g2.kernel] = i + 1
+    kmax = max(_k(b.dw) for b in blocks)
 
     def cat(ts: list[Tensor]) -> Tensor:
         return torch.cat(ts) if len(ts) > 1 else ts[0]
 
-    def pad(wt: Tensor) -> Tensor:
-        d = (gk - wt.shape[-1]) // 2
+    def pad(wt: Tensor, to: int = gk) -> Tensor:
+        d = (to - wt.shape[-1]) // 2
         return F.pad(wt, [d, d, d, d]) if d else wt
 
     bn1 = [b.g1.primary_bn for b in blocks]
@@ -294,8 +321,8 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
         cat([b.weight for b in bn1]), cat([b.bias for b in bn1]),
         cat([pad(b.g1.cheap.weight) for b in blocks]),
         cat([b.weight for b in bnc]), cat([b.bias for b in bnc]),
-        cat([b.dw.weight[:wi] for b, wi in zip(blocks, widths, strict=True)]),
-        cat([b.dw.weight[wi:] for b, wi in zip(blocks, widths, strict=True)]),
+        cat([pad(b.dw.weight[:wi], kmax) for b, wi in zip(blocks, widths, strict=True)]),
+        cat([pad(b.dw.weight[wi:], kmax) for b, wi in zip(blocks, widths, strict=True)]),
         cat([b.weight[:wi] for b, wi in zip(bnd, widths, strict=True)]),
         cat([b.bias[:wi] for b, wi in zip(bnd, widths, strict=True)]),
         cat([b.weight[wi:] for b, wi in zip(bnd, widths, strict=True)]),
@@ -311,9 +338,10 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
         widths=tuple(widths),
         reduced=tuple(b.se.reduce.out_channels for b in blocks),
         q=blocks[0].g2.width,
-        kernel=_k(blocks[0].dw),
+        kernel=kmax,
+        main_groups=_runs([_k(b.dw) for b in blocks], widths),
         cheap_kernel=gk,
-        cheap_groups=tuple((end, kk) for kk, end in ends.items()),
+        cheap_groups=_runs([b.g1.kernel for b in blocks], widths),
         stride=int(blocks[0].dw.stride[0]),
         eps=float(blocks[0].dw_bn.eps),
         groups=(
@@ -331,7 +359,7 @@ def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = Fals
     tail = TailSpec(
         q=q,
         cheap_kernel=gk,
-        cheap_groups=tuple((q * blocks_to, kk) for kk, blocks_to in ends_by_count.items()),
+        cheap_groups=_runs([g.kernel for g in g2], [q] * len(g2)),
         eps=float(g2[0].primary_bn.eps),
         groups=(
             tuple(BNPart(g.primary_bn, 0, q) for g in g2),
@@ -362,6 +390,8 @@ class FastMixedLayer(MixedLayer):
         active: one bool per held block (canonical order); False = left the computation.
         checkpoint: the checkpointing mode.
         checkpoint_mb: the ``auto`` threshold.
+        merge_px: lean CPU training steps run the layer as one chunk when its input has at
+            most this many pixels (default :data:`MERGE_PX`; 0: never).
     """
 
     def __init__(
@@ -384,8 +414,10 @@ class FastMixedLayer(MixedLayer):
         self.checkpoint = checkpoint
         self.checkpoint_mb = float(checkpoint_mb)
         self.split_mb = None if split_mb is None else float(split_mb)
+        self.merge_px = MERGE_PX
         self.active: list[bool] = [True] * len(self.blocks)
         self._chunks: list[_Chunk] | None = None
+        self._merged: list[_Chunk] | None = None
 
     @classmethod
     def from_mixed(
@@ -414,7 +446,7 @@ class FastMixedLayer(MixedLayer):
             raise ArchtoolsError("a layer needs at least one active candidate", where=where)
         if flags != self.active:
             self.active = flags
-            self._chunks = None
+            self._chunks = self._merged = None
 
     def chunks(self) -> list[_Chunk]:
         """The active inverted-bottleneck candidates grouped by depthwise kernel K."""
@@ -429,6 +461,35 @@ class FastMixedLayer(MixedLayer):
                 for v in by_k.values()
             ]
         return self._chunks
+
+    def _chunks_for(self, x: Tensor) -> list[_Chunk]:
+        """:meth:`chunks`, or all of them as one where the lean step merges them."""
+        chunks = self.chunks()
+        if (
+            len(chunks) < 2
+            or x.shape[-2] * x.shape[-1] > self.merge_px
+            or not self._lean_step(x)
+            or not all(_lean_ok(ch) for ch in chunks)
+        ):
+            return chunks
+        if self._merged is None:
+            self._merged = [
+                _Chunk(
+                    tuple(j for ch in chunks for j in ch.positions),
+                    tuple(b for ch in chunks for b in ch.blocks),
+                )
+            ]
+        return self._merged
+
+    def _lean_step(self, x: Tensor) -> bool:
+        """Whether ``x`` takes the lean path (a CPU training step with gradients)."""
+        return (
+            self.checkpoint == "lean"
+            and self.training
+            and torch.is_grad_enabled()
+            and x.device.type == "cpu"
+            and x.shape[0] * x.shape[-2] * x.shape[-1] > 1
+        )
 
     @staticmethod
     def _mib(mids: int, x: Tensor) -> float:
@@ -460,8 +521,7 @@ class FastMixedLayer(MixedLayer):
         if self.checkpoint == "lean":
             if not (self.training and torch.is_grad_enabled()):
                 return _chunk_forward(ch, x, w, self.training, True)
-            cpu = x.device.type == "cpu" and x.shape[0] * x.shape[-2] * x.shape[-1] > 1
-            if not (cpu and _lean_ok(ch)):  # elsewhere "lean" trains as "all"
+            if not (self._lean_step(x) and _lean_ok(ch)):  # elsewhere "lean" trains as "all"
                 return self._run_pieces(ch, x, w)
             return _lean_chunk_forward(ch, x, w, self._mib(ch.mid_total, x) > self.checkpoint_mb)
         if not self._wants_checkpoint(ch, x):
@@ -502,7 +562,7 @@ class FastMixedLayer(MixedLayer):
             x = x.contiguous(memory_format=CHANNELS_LAST)
         out: Tensor | None = None
         residual: list[int] = []
-        for ch in self.chunks():
+        for ch in self._chunks_for(x):
             w = weights[list(ch.positions)]
             y = self._run_chunk(ch, x, w)
             out = y if out is None else out + y

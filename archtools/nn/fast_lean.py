@@ -19,7 +19,9 @@ on float32, aten's ``native_batch_norm_backward``, ``silu_backward`` and
 main depthwise conv runs on the primary half and on the cheap half of every candidate's
 expansion separately (a depthwise conv is per channel), and the Ghost cheap convs of
 kernel 3 run as kernel 5 with zero-padded weights (their weight gradient is computed as a
-3x3 one on their channel range), so each stage is one op.
+3x3 one on their channel range), so each stage is one op. A merged chunk
+(:data:`archtools.nn.fast.MERGE_PX`) pads its main depthwise kernels to the largest the
+same way (``LeanSpec.main_groups``).
 
 Two refinements for the large early layers:
 
@@ -92,10 +94,14 @@ class LeanSpec:
         widths: Ghost-primary width ``w_i`` of each candidate (its expansion is ``2 w_i``).
         reduced: Squeeze-Excite bottleneck width of each candidate.
         q: Ghost-primary width of the projection (its output is ``2 q``).
-        kernel: main depthwise kernel K.
+        kernel: main depthwise kernel K (the largest of a merged chunk, to which the
+            others' weights are zero-padded).
+        main_groups: ``(end channel, true kernel)`` of the main depthwise conv's channel
+            ranges in a half (one range but in a merged chunk, whose candidates are ordered
+            by K).
         cheap_kernel: kernel of the (padded) Ghost cheap conv.
-        cheap_groups: ``(end channel, true kernel)`` of the cheap conv's channel ranges (the
-            candidates are ordered by cheap kernel, so each kernel is one range).
+        cheap_groups: ``(end channel, true kernel)`` of the cheap conv's channel ranges
+            (consecutive runs of candidates with the same cheap kernel).
         stride: stride of the main depthwise conv.
         eps: batch-norm epsilon.
         groups: BN parts of the four normalised tensors (``z1``, ``c1``, ``d_p``, ``d_c``).
@@ -108,6 +114,7 @@ class LeanSpec:
     reduced: tuple[int, ...]
     q: int
     kernel: int
+    main_groups: tuple[tuple[int, int], ...]
     cheap_kernel: int
     cheap_groups: tuple[tuple[int, int], ...]
     stride: int
@@ -214,26 +221,27 @@ def _dw_input_grad(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> Tensor:
     return gx.contiguous(memory_format=CHANNELS_LAST)
 
 
-def _cheap_back(
-    g4: Tensor, x4: Tensor, w: Tensor, groups: tuple[tuple[int, int], ...]
+def _ranged_dw_back(
+    g4: Tensor, x4: Tensor, w: Tensor, groups: tuple[tuple[int, int], ...], stride: int
 ) -> tuple[Tensor, Tensor]:
-    """:func:`_dw_back` of the Ghost cheap conv, whose narrower kernels are zero-padded.
+    """:func:`_dw_back` of a depthwise conv whose narrower kernels are zero-padded to ``w``'s.
 
-    ``groups``: ``(end channel, true kernel)`` of consecutive channel ranges. The weight
-    gradient of a range with a narrower kernel is that kernel's (the padded taps' gradient
-    is dropped by the padding's backward anyway), computed in place on the range by the
-    native kernel; elsewhere the whole padded gradient is computed.
+    ``groups``: ``(end channel, true kernel)`` of consecutive channel ranges (the Ghost cheap
+    convs of kernels 3 and 5; the main depthwise convs of a merged chunk, kernels 3, 5 and 7).
+    The weight gradient of a range with a narrower kernel is that kernel's (the padded taps'
+    gradient is dropped by the padding's backward anyway), computed in place on the range by
+    the native kernel; elsewhere the whole padded gradient is computed.
     """
     k = w.shape[-1]
     if len(groups) == 1 or x4.dtype != torch.float32 or not kernels.available():
-        return _dw_back(g4, x4, w, 1)
+        return _dw_back(g4, x4, w, stride)
     parts, lo = [], 0
     for hi, kk in groups:
-        part = kernels.dw_weight_grad(g4, x4, kk, 1, kk // 2, (lo, hi))
+        part = kernels.dw_weight_grad(g4, x4, kk, stride, kk // 2, (lo, hi))
         d = (k - kk) // 2
         parts.append(F.pad(part, [d, d, d, d]) if d else part)
         lo = hi
-    return _dw_input_grad(g4, x4, w, 1), torch.cat(parts)
+    return _dw_input_grad(g4, x4, w, stride), torch.cat(parts)
 
 
 def _native(rows: Tensor) -> bool:
@@ -561,16 +569,17 @@ class LeanExpand(torch.autograd.Function):
         # main depthwise conv of both halves
         if prim4 is None:
             prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
-        g_prim, g_wdp = _dw_back(from_rows(g_dp, n, ho, wo), prim4, wdp, s)
+        mg = spec.main_groups
+        g_prim, g_wdp = _ranged_dw_back(from_rows(g_dp, n, ho, wo), prim4, wdp, mg, s)
         del g_dp
         if cheap4 is None:
             cheap4 = from_rows(_act(c1r, gc, bc, mc, ic), n, h, w)
-        g_cheap, g_wdc = _dw_back(from_rows(g_dc, n, ho, wo), cheap4, wdc, s)
+        g_cheap, g_wdc = _ranged_dw_back(from_rows(g_dc, n, ho, wo), cheap4, wdc, mg, s)
         del g_dc, cheap4
         # Ghost cheap conv
         g_c1, g_gc, g_bc = _bn_act_back(to_rows(g_cheap), c1r, gc, bc, mc, ic, eps)
         del g_cheap
-        g_prim2, g_wc = _cheap_back(from_rows(g_c1, n, h, w), prim4, wc, spec.cheap_groups)
+        g_prim2, g_wc = _ranged_dw_back(from_rows(g_c1, n, h, w), prim4, wc, spec.cheap_groups, 1)
         del g_c1, prim4
         g_prim_rows = to_rows(g_prim).add_(to_rows(g_prim2))
         del g_prim2
@@ -662,8 +671,8 @@ class LeanTail(torch.autograd.Function):
         g_c2, g_gc2, g_bc2 = _aten.native_batch_norm_backward(
             torch.mm(gc, kt), c2r, gc2, None, None, mc, ic, True, spec.eps, [True, True, True]
         )
-        g_p2c, g_wc2 = _cheap_back(from_rows(g_c2, n, ho, wo), from_rows(p2, n, ho, wo), wc2,
-                                   spec.cheap_groups)  # fmt: skip
+        g_p2c, g_wc2 = _ranged_dw_back(from_rows(g_c2, n, ho, wo), from_rows(p2, n, ho, wo),
+                                       wc2, spec.cheap_groups, 1)  # fmt: skip
         del g_c2, p2
         g_p2 = to_rows(g_p2c).addmm_(gp, kt)
         g_z2, g_g2, g_b2 = _aten.native_batch_norm_backward(
