@@ -24,6 +24,9 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     assert res["same_result"] is True
     assert res["speedup"] == pytest.approx(res["naive_step_s"] / res["fast_step_s"])
     kinds = {r["kind"]: r for r in res["rows"]}
+    # two alternating rounds of naive and fast, their timed steps pooled
+    assert res["rounds"] == 2 and len(res["speedup_rounds"]) == 2
+    assert len(kinds["naive"]["steps_s"]) == 2 and len(kinds["pruned"]["steps_s"]) == 1
     assert set(kinds) == {"naive", "fast", "pruned", "survivors", "survivors-naive"}
     for kind in ("naive", "fast"):  # the untimed profile step of each
         parts = kinds[kind]["breakdown"]
@@ -33,3 +36,13 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     assert kinds["fast"]["live_peak_mib"] < kinds["naive"]["live_peak_mib"]
     text = out.read_text()
     assert "speedup" in text and "live-tensor peak" in text and "| naive |" in text
+
+
+def test_bench_supernet_bad_rounds(tmp_path: Path) -> None:
+    out = tmp_path / "r.md"
+    cmd = [sys.executable, "-m", "archtools", "bench", "supernet", "--rounds", "0", "-o", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "--rounds" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not out.exists()

@@ -117,7 +117,10 @@ def bench_supernet(
     resolution: str = typer.Option("128x128", "--resolution", help="Input HxW."),
     batch_size: int = typer.Option(8, "--batch-size", help="Batch."),
     steps: int = typer.Option(3, "--steps", help="Timed steps per implementation (median)."),
-    warmup: int = typer.Option(1, "--warmup", help="Untimed steps first."),
+    warmup: int = typer.Option(2, "--warmup", help="Untimed steps first (per child)."),
+    rounds: int = typer.Option(
+        2, "--rounds", help="Naive and fast children each, alternately (steps pooled)."
+    ),
     threads: int | None = typer.Option(None, "--threads", help="torch threads (default: CPUs)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP on CUDA)."),
     checkpoint: str = typer.Option(
@@ -141,7 +144,13 @@ def bench_supernet(
             emit(Output(data={"skipped": "no CUDA device"}, summary=[("skipped", "no CUDA")]), fmt)
             return
     h, w = parse_resolution(resolution)
-    res = run_supernet_bench(h, w, batch_size, steps, warmup, threads, device, checkpoint)
+    if min(steps, rounds) < 1 or warmup < 0:
+        raise ArchtoolsError(
+            f"--steps and --rounds must be >= 1 and --warmup >= 0, got {steps}, {rounds}, {warmup}"
+        )
+    res = run_supernet_bench(
+        h, w, batch_size, steps, warmup, threads, device, checkpoint, rounds=rounds
+    )
     write_supernet_report(res, out)
     cols = ["implementation", "s/step", "CPU s/step", "peak MiB", "net MiB"]
     rows = [[r["kind"], r["step_s"], r["step_cpu_s"], r["peak_mib"], r["peak_net_mib"]]
