@@ -15,7 +15,7 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     out = tmp_path / "bench-supernet.md"
     cmd = [
         sys.executable, "-m", "archtools", "bench", "supernet", "--resolution", "64x64",
-        "--batch-size", "2", "--steps", "1", "--warmup", "0", "--threads", "1",
+        "--batch-size", "2", "--steps", "2", "--warmup", "0", "--threads", "1",
         "--format", "json", "--out", str(out),
     ]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
@@ -24,9 +24,14 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     assert res["same_result"] is True
     assert res["speedup"] == pytest.approx(res["naive_step_s"] / res["fast_step_s"])
     kinds = {r["kind"]: r for r in res["rows"]}
-    # two alternating rounds of naive and fast, their timed steps pooled
-    assert res["rounds"] == 2 and len(res["speedup_rounds"]) == 2
-    assert len(kinds["naive"]["steps_s"]) == 2 and len(kinds["pruned"]["steps_s"]) == 1
+    assert len(kinds["naive"]["steps_s"]) == 2 and len(kinds["fast"]["steps_s"]) == 2
+    naive, fast = kinds["naive"]["steps_s"], kinds["fast"]["steps_s"]
+    ratios = [a / b for a, b in zip(naive, fast, strict=True)]
+    assert res["speedup_pairs"] == pytest.approx(sum(ratios) / 2)  # the median of two
+    # the two children took their steps in turn: naive, fast, naive, fast, ...
+    starts = sorted([(t, "naive") for t in kinds["naive"]["starts"]]
+                    + [(t, "fast") for t in kinds["fast"]["starts"]])  # fmt: skip
+    assert [k for _, k in starts] == ["naive", "fast"] * 2
     assert set(kinds) == {"naive", "fast", "pruned", "survivors", "survivors-naive"}
     for kind in ("naive", "fast"):  # the untimed profile step of each
         parts = kinds[kind]["breakdown"]
@@ -38,11 +43,11 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     assert "speedup" in text and "live-tensor peak" in text and "| naive |" in text
 
 
-def test_bench_supernet_bad_rounds(tmp_path: Path) -> None:
+def test_bench_supernet_bad_steps(tmp_path: Path) -> None:
     out = tmp_path / "r.md"
-    cmd = [sys.executable, "-m", "archtools", "bench", "supernet", "--rounds", "0", "-o", str(out)]
+    cmd = [sys.executable, "-m", "archtools", "bench", "supernet", "--steps", "0", "-o", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
-    assert "--rounds" in proc.stderr and "Traceback" not in proc.stderr
+    assert "--steps" in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert not out.exists()

@@ -22,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -126,8 +127,19 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
     base = _rss_mib()
-    walls, cpus = [], []
+    walls: list[float] = []
+    cpus: list[float] = []
+    starts: list[float] = []
+
+    def wait() -> None:  # paced: one step at a time, when the parent says so
+        if args.get("paced"):
+            print(json.dumps({"ready": len(walls)}), flush=True)
+            if sys.stdin.readline().strip() != "go":
+                raise SystemExit(1)
+
     for s in range(args["warmup"] + args["steps"]):
+        wait()
+        starts.append(time.time())
         t, c = time.perf_counter(), time.process_time()
         out = step()
         if cuda:
@@ -141,6 +153,7 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
                 if a.grad is not None:
                     grads[f"alpha.{i}"] = a.grad.detach().float().cpu()
             torch.save({"out": out.detach().float().cpu(), "grads": grads}, args["dump"])
+    wait()
     timed, timed_cpu = walls[args["warmup"] :], cpus[args["warmup"] :]
     peak = _rss_mib()  # before the untimed profile steps below
     extra: dict[str, Any] = {}
@@ -152,7 +165,7 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
         extra["breakdown"] = op_breakdown(step, native_seconds)
     res = {
         "kind": kind, "device": device, "step_s": statistics.median(timed),
-        "step_cpu_s": statistics.median(timed_cpu), "steps_s": timed, "steps_cpu_s": timed_cpu,
+        "step_cpu_s": statistics.median(timed_cpu), "steps_s": timed, "starts": starts,
         "base_mib": base, "peak_mib": peak, "peak_net_mib": peak - base,
         "params_m": sum(p.numel() for p in params) / 1e6, **extra,
     }  # fmt: skip
@@ -247,16 +260,60 @@ def expanded_gb(height: int, width: int, batch: int) -> float:
     return total * 4 / 1e9
 
 
-def _merge_rounds(first: dict[str, Any], more: dict[str, Any]) -> dict[str, Any]:
-    """One row from two children of the same kind: all timed steps, the larger peaks."""
-    walls = [*first["steps_s"], *more["steps_s"]]
-    cpus = [*first["steps_cpu_s"], *more["steps_cpu_s"]]
-    out = {**first, "steps_s": walls, "steps_cpu_s": cpus}
-    out["step_s"], out["step_cpu_s"] = statistics.median(walls), statistics.median(cpus)
-    for key in ("peak_mib", "peak_net_mib", "cuda_peak_mib"):
-        if key in first:
-            out[key] = max(first[key], more[key])
-    return out
+def _reap(proc: subprocess.Popen[str]) -> None:
+    """Kill a child still running (the parent failed or was interrupted)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def _run_paced(args: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Children that take their steps in turn (one step of each, then the next, ...).
+
+    Each child builds its model and data, then runs one step per ``go`` line the parent
+    writes and reports ``ready`` after it; so the children's steps interleave in time and
+    never overlap, and each keeps its own peak memory. Returns their results, in order.
+    """
+    env = {**os.environ, "OMP_NUM_THREADS": str(args[0]["threads"])}
+    with contextlib.ExitStack() as stack:
+        errs = [stack.enter_context(tempfile.TemporaryFile("w+")) for _ in args]
+        procs: list[subprocess.Popen[str]] = []
+        for a, err in zip(args, errs, strict=True):
+            cmd = [sys.executable, "-m", "archtools.bench.supernet", "--child",
+                   json.dumps({**a, "paced": True})]  # fmt: skip
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=err, text=True, env=env)  # fmt: skip
+            stack.callback(_reap, proc)
+            procs.append(proc)
+
+        def failed(i: int) -> RuntimeError:
+            errs[i].seek(0)
+            tail = " ".join(errs[i].read().strip().splitlines()[-3:])
+            return RuntimeError(f"bench child {args[i]['kind']} failed: {tail}")
+
+        def ready(i: int) -> None:
+            if '"ready"' not in cast(Any, procs[i].stdout).readline():
+                raise failed(i)
+
+        def go(i: int) -> None:
+            stdin = cast(Any, procs[i].stdin)
+            stdin.write("go\n")
+            stdin.flush()
+
+        for i in range(len(procs)):
+            ready(i)  # built
+        for _ in range(args[0]["warmup"] + args[0]["steps"]):
+            for i in range(len(procs)):
+                go(i)
+                ready(i)  # its step is done
+        results = []
+        for i, proc in enumerate(procs):  # the untimed rest (dumps, profiles), one at a time
+            go(i)
+            out, _ = proc.communicate()
+            if proc.returncode != 0:
+                raise failed(i)
+            results.append(json.loads(out.strip().splitlines()[-1]))
+        return results
 
 
 def _run_child(args: dict[str, Any]) -> dict[str, Any]:
@@ -271,22 +328,20 @@ def run_supernet_bench(
     height: int = 128,
     width: int = 128,
     batch: int = 8,
-    steps: int = 3,
+    steps: int = 4,
     warmup: int = 2,
     threads: int | None = None,
     device: str = "cpu",
     checkpoint: str = "lean",
     retain_memory: bool = True,
-    rounds: int = 2,
 ) -> dict[str, Any]:
     """Run naive, fast, pruned and survivors-only children; return the figures.
 
-    Naive and fast run ``rounds`` times each, alternately (naive, fast, naive, ...), each
-    child with ``warmup`` untimed steps (the second step of a fresh process still runs up to
-    1.5x slower than later ones) and ``steps`` timed ones. Their step time is the
-    median of all their timed steps; ``speedup_rounds`` is the ratio of each round's medians,
-    so that a drift of the shared machine between children shows. Peaks are the larger of
-    the rounds'; the result check and the profile come from the first round.
+    The naive and the fast child take their steps in turn (:func:`_run_paced`): naive step,
+    fast step, naive step, ..., ``warmup`` untimed ones each (the second step of a fresh
+    process still runs up to 1.5x slower than later ones), then ``steps`` timed ones. So a
+    drift of the shared machine reaches both alike; ``speedup_pairs`` is the median of the
+    ratios of the steps taken one after the other.
     """
     threads = threads or (os.cpu_count() or 1)
     common = {
@@ -301,15 +356,10 @@ def run_supernet_bench(
         "retain_memory": retain_memory,
     }
     rows: dict[str, dict[str, Any]] = {}
-    rounds = max(1, rounds)
-    medians: dict[str, list[float]] = {"naive": [], "fast": []}  # per round
     with tempfile.TemporaryDirectory() as tmp:
-        for r in range(rounds):  # naive and fast alternate: both see the machine's drift
-            for kind in ("naive", "fast"):
-                dump = str(Path(tmp) / f"{kind}.pt") if r == 0 else None
-                row = _run_child({**common, "kind": kind, "dump": dump, "profile": r == 0})
-                rows[kind] = row if r == 0 else _merge_rounds(rows[kind], row)
-                medians[kind].append(row["step_s"])
+        pair = [{**common, "kind": kind, "dump": str(Path(tmp) / f"{kind}.pt"), "profile": True}
+                for kind in ("naive", "fast")]  # fmt: skip
+        rows["naive"], rows["fast"] = _run_paced(pair)
         for kind in KINDS[2:]:
             rows[kind] = _run_child({**common, "kind": kind, "dump": None, "profile": False})
         ref = str(Path(tmp) / "naive-cl.pt")
@@ -331,8 +381,9 @@ def run_supernet_bench(
         "rows": list(rows.values()),
         "naive_step_s": nv["step_s"], "fast_step_s": fa["step_s"],
         "speedup": nv["step_s"] / fa["step_s"],
-        "rounds": rounds,
-        "speedup_rounds": [a / b for a, b in zip(medians["naive"], medians["fast"], strict=True)],
+        "speedup_pairs": statistics.median(
+            a / b for a, b in zip(nv["steps_s"], fa["steps_s"], strict=True)
+        ),
         "speedup_cpu": nv["step_cpu_s"] / fa["step_cpu_s"],
         "memory_ratio": fa[mem_key] / nv[mem_key],
         "memory_ratio_gross": fa["peak_mib"] / nv["peak_mib"],
@@ -401,9 +452,8 @@ def write_supernet_report(res: dict[str, Any], path: str | Path, notes: str = ""
         f"Generated by `archtools bench supernet` on {machine_line()}; torch {res['torch']}, "
         f"{res['threads']} torch threads, device {res['device']}; input {res['height']}x"
         f"{res['width']}, batch {res['batch']}; median of {res['steps']} timed steps after "
-        f"{res['warmup']} warm-up, each implementation in a fresh interpreter (naive and fast: "
-        f"{res.get('rounds', 1)} alternating children each, their timed steps pooled); "
-        f"checkpointing `{res['checkpoint']}`.",
+        f"{res['warmup']} warm-up, each implementation in a fresh interpreter (naive and fast "
+        f"taking their steps in turn); checkpointing `{res['checkpoint']}`.",
         "",
         "| implementation | s / step (wall) | CPU s / step | peak RSS (MiB) | net of model (MiB) |",
         "|---|---|---|---|---|",
@@ -416,8 +466,8 @@ def write_supernet_report(res: dict[str, Any], path: str | Path, notes: str = ""
     lines += [
         "",
         f"- speedup (naive / fast, wall): **{res['speedup']:.2f}** (CPU time: "
-        f"{res['speedup_cpu']:.2f}; round by round: "
-        f"{', '.join(f'{v:.2f}' for v in res.get('speedup_rounds', [res['speedup']]))})",
+        f"{res['speedup_cpu']:.2f}; median ratio of the steps taken one after the other: "
+        f"{res.get('speedup_pairs', res['speedup']):.2f})",
         f"- memory_ratio (fast / naive, net of model): **{res['memory_ratio']:.3f}** (gross "
         f"RSS: {res['memory_ratio_gross']:.3f})",
         f"- same_result: **{res['same_result']}** (relative L2 errors, fast against naive, "

@@ -116,11 +116,10 @@ def bench_supernet(
     ),
     resolution: str = typer.Option("128x128", "--resolution", help="Input HxW."),
     batch_size: int = typer.Option(8, "--batch-size", help="Batch."),
-    steps: int = typer.Option(3, "--steps", help="Timed steps per implementation (median)."),
-    warmup: int = typer.Option(2, "--warmup", help="Untimed steps first (per child)."),
-    rounds: int = typer.Option(
-        2, "--rounds", help="Naive and fast children each, alternately (steps pooled)."
+    steps: int = typer.Option(
+        4, "--steps", help="Timed steps per implementation (median; naive and fast in turn)."
     ),
+    warmup: int = typer.Option(2, "--warmup", help="Untimed steps first (per child)."),
     threads: int | None = typer.Option(None, "--threads", help="torch threads (default: CPUs)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP on CUDA)."),
     checkpoint: str = typer.Option(
@@ -144,12 +143,10 @@ def bench_supernet(
             emit(Output(data={"skipped": "no CUDA device"}, summary=[("skipped", "no CUDA")]), fmt)
             return
     h, w = parse_resolution(resolution)
-    if min(steps, rounds) < 1 or warmup < 0:
-        raise ArchtoolsError(
-            f"--steps and --rounds must be >= 1 and --warmup >= 0, got {steps}, {rounds}, {warmup}"
-        )
+    if steps < 1 or warmup < 0:
+        raise ArchtoolsError(f"--steps must be >= 1 and --warmup >= 0, got {steps} and {warmup}")
     res = run_supernet_bench(
-        h, w, batch_size, steps, warmup, threads, device, checkpoint, rounds=rounds
+        h, w, batch_size, steps, warmup, threads, device, checkpoint
     )
     write_supernet_report(res, out)
     cols = ["implementation", "s/step", "CPU s/step", "peak MiB", "net MiB"]
