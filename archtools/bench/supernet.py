@@ -235,7 +235,8 @@ def _supernet_gmac(height: int, width: int, batch: int) -> float:
 
 
 def expanded_gb(height: int, width: int, batch: int) -> float:
-    """GB (float32) of the raw conv outputs the lean path keeps per step: z1, c1, d_p, d_c.
+    """GB (float32) of the raw conv outputs of the lean path per step: z1, c1, d_p, d_c
+    (computed once, and again where a large layer keeps only its input).
 
     Per layer, the 18 inverted-bottleneck candidates' Ghost-primary widths sum to
     ``30 * cin`` channels; z1 and c1 are at the layer's input size, d_p and d_c at its output.
@@ -434,7 +435,8 @@ def _breakdown_lines(res: dict[str, Any]) -> list[str]:
         f"- the fast step's convolution and matrix-product kernels alone take {kernels:.2f} s "
         f"(profiled), {kernels / res['naive_step_s'] * 100:.0f}% of the naive step; "
         f"3x the naive step leaves {res['naive_step_s'] / 3:.2f} s for everything",
-        f"- the raw conv outputs the lean path keeps (z1, c1, d_p, d_c) hold "
+        f"- the raw conv outputs of the lean path (z1, c1, d_p, d_c; the large layers keep "
+        f"only their input and recompute them) hold "
         f"{res.get('expanded_gb', 0.0):.2f} GB per step; one pass over them at the copy "
         f"bandwidth above takes {res.get('expanded_gb', 0.0) / res['copy_gb_per_s']:.2f} s",
         "",
