@@ -145,9 +145,7 @@ def bench_supernet(
     h, w = parse_resolution(resolution)
     if steps < 1 or warmup < 0:
         raise ArchtoolsError(f"--steps must be >= 1 and --warmup >= 0, got {steps} and {warmup}")
-    res = run_supernet_bench(
-        h, w, batch_size, steps, warmup, threads, device, checkpoint
-    )
+    res = run_supernet_bench(h, w, batch_size, steps, warmup, threads, device, checkpoint)
     write_supernet_report(res, out)
     cols = ["implementation", "s/step", "CPU s/step", "peak MiB", "net MiB"]
     rows = [[r["kind"], r["step_s"], r["step_cpu_s"], r["peak_mib"], r["peak_net_mib"]]
