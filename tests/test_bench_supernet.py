@@ -32,6 +32,9 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     starts = sorted([(t, "naive") for t in kinds["naive"]["starts"]]
                     + [(t, "fast") for t in kinds["fast"]["starts"]])  # fmt: skip
     assert [k for _, k in starts] == ["naive", "fast"] * 2
+    after = ("pruned", "survivors", "survivors-naive")  # these three in turn too
+    starts = sorted((t, k) for k in after for t in kinds[k]["starts"])
+    assert [k for _, k in starts] == list(after) * 2
     assert set(kinds) == {"naive", "fast", "pruned", "survivors", "survivors-naive"}
     for kind in ("naive", "fast"):  # the untimed profile step of each
         parts = kinds[kind]["breakdown"]

@@ -342,7 +342,8 @@ def run_supernet_bench(
     fast step, naive step, ..., ``warmup`` untimed ones each (the second step of a fresh
     process still runs up to 1.5x slower than later ones), then ``steps`` timed ones. So a
     drift of the shared machine reaches both alike; ``speedup_pairs`` is the median of the
-    ratios of the steps taken one after the other.
+    ratios of the steps taken one after the other. The pruned network and the two
+    survivors-only ones take their steps in turn the same way.
     """
     threads = threads or (os.cpu_count() or 1)
     common = {
@@ -361,8 +362,8 @@ def run_supernet_bench(
         pair = [{**common, "kind": kind, "dump": str(Path(tmp) / f"{kind}.pt"), "profile": True}
                 for kind in ("naive", "fast")]  # fmt: skip
         rows["naive"], rows["fast"] = _run_paced(pair)
-        for kind in KINDS[2:]:
-            rows[kind] = _run_child({**common, "kind": kind, "dump": None, "profile": False})
+        after = [{**common, "kind": kind, "dump": None, "profile": False} for kind in KINDS[2:]]
+        rows.update(zip(KINDS[2:], _run_paced(after), strict=True))  # pruned vs survivors
         ref = str(Path(tmp) / "naive-cl.pt")
         _run_child({**common, "kind": "naive", "dump": ref, "channels_last": True,
                     "warmup": 0, "steps": 1})  # fmt: skip
