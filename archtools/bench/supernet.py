@@ -43,6 +43,11 @@ KEYPOINTS = 9
 EPS = 0.1
 SAME_RTOL = 1e-2
 KINDS = ("naive", "fast", "pruned", "survivors", "survivors-naive")
+DEFAULT_STEPS = 4
+"""Timed steps per implementation (their median is the step time)."""
+DEFAULT_WARMUP = 2
+"""Untimed steps per child first: the second step of a fresh process still runs up to 1.5x
+slower than later ones."""
 
 
 def _rss_mib() -> float:
@@ -329,8 +334,8 @@ def run_supernet_bench(
     height: int = 128,
     width: int = 128,
     batch: int = 8,
-    steps: int = 4,
-    warmup: int = 2,
+    steps: int = DEFAULT_STEPS,
+    warmup: int = DEFAULT_WARMUP,
     threads: int | None = None,
     device: str = "cpu",
     checkpoint: str = "lean",
@@ -339,8 +344,8 @@ def run_supernet_bench(
     """Run naive, fast, pruned and survivors-only children; return the figures.
 
     The naive and the fast child take their steps in turn (:func:`_run_paced`): naive step,
-    fast step, naive step, ..., ``warmup`` untimed ones each (the second step of a fresh
-    process still runs up to 1.5x slower than later ones), then ``steps`` timed ones. So a
+    fast step, naive step, ..., ``warmup`` untimed ones each (:data:`DEFAULT_WARMUP`), then
+    ``steps`` timed ones. So a
     drift of the shared machine reaches both alike; ``speedup_pairs`` is the median of the
     ratios of the steps taken one after the other. The pruned network and the two
     survivors-only ones take their steps in turn the same way.

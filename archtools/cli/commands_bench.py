@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from archtools.bench.supernet import DEFAULT_STEPS, DEFAULT_WARMUP
 from archtools.cli.common import FORMAT_OPTION
 from archtools.cli.output import Format, Output, Table, emit
 
@@ -117,9 +118,13 @@ def bench_supernet(
     resolution: str = typer.Option("128x128", "--resolution", help="Input HxW."),
     batch_size: int = typer.Option(8, "--batch-size", help="Batch."),
     steps: int = typer.Option(
-        4, "--steps", help="Timed steps per implementation (median; naive and fast in turn)."
+        DEFAULT_STEPS,
+        "--steps",
+        help="Timed steps per implementation (median; naive and fast in turn).",
     ),
-    warmup: int = typer.Option(2, "--warmup", help="Untimed steps first (per child)."),
+    warmup: int = typer.Option(
+        DEFAULT_WARMUP, "--warmup", help="Untimed steps first (per child)."
+    ),
     threads: int | None = typer.Option(None, "--threads", help="torch threads (default: CPUs)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP on CUDA)."),
     checkpoint: str = typer.Option(
