@@ -97,8 +97,17 @@ def test_batch_norm_silu_kernels_match_autograd(rows: int, cols: int) -> None:
     act = kernels.silu_affine(z, scale, beta - mean * scale)
     torch.testing.assert_close(act.double(), ref.detach(), rtol=1e-5, atol=1e-5)
     got = kernels.bn_silu_backward(ga, z, gamma, beta, mean, invstd)
-    want = torch.autograd.grad(ref, [zz, gg, bb], ga.double())
+    want = torch.autograd.grad(ref, [zz, gg, bb], ga.double(), retain_graph=True)
     for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g.double(), w, rtol=1e-4, atol=1e-4)
+    # two gradients of the activation (it feeds two convs), summed inside the kernel; the
+    # result is written into the second one's memory
+    ga2 = torch.randn(rows, cols, generator=gen)
+    second = ga2.clone()
+    got2 = kernels.bn_silu_backward(ga, z, gamma, beta, mean, invstd, ga2=second)
+    assert got2[0].data_ptr() == second.data_ptr()
+    want2 = torch.autograd.grad(ref, [zz, gg, bb], (ga + ga2).double())
+    for g, w in zip(got2, want2, strict=True):
         torch.testing.assert_close(g.double(), w, rtol=1e-4, atol=1e-4)
 
 

@@ -244,6 +244,18 @@ def _ranged_dw_back(
     return _dw_input_grad(g4, x4, w, stride), torch.cat(parts)
 
 
+def _weight_grad_1x1(g: Tensor, x: Tensor) -> Tensor:
+    """``g^T x`` (P, Cin): the weight gradient of a 1x1 conv from rows ``g`` (R, P), ``x`` (R, Cin).
+
+    With many rows (R >= 4 P: the large early layers) MKL forms ``x^T g`` and a transposed
+    copy faster than ``g^T x`` directly (32768 x 320 x 32: 4.2 against 7.8 ms here); with
+    few rows and wide P the other way round (128 x 9600 x 320: 3.2 against 10.5 ms).
+    """
+    if g.shape[0] >= 4 * g.shape[1]:
+        return torch.mm(x.t(), g).t().contiguous()
+    return torch.mm(g.t(), x)
+
+
 def _native(rows: Tensor) -> bool:
     """Whether the fused native BN + SiLU kernels take this (CPU float32) tensor."""
     return rows.dtype == torch.float32 and rows.device.type == "cpu" and kernels.available()
@@ -264,10 +276,17 @@ def _bn_act_back(
     mean: Tensor,
     invstd: Tensor,
     eps: float,
+    ga2: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics."""
+    """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics.
+
+    ``ga2``: a second gradient of the activation (one that feeds two convolutions), added to
+    ``ga``; its memory may be reused for the result.
+    """
     if _native(rows):
-        return kernels.bn_silu_backward(ga, rows, gamma, beta, mean, invstd)
+        return kernels.bn_silu_backward(ga, rows, gamma, beta, mean, invstd, ga2=ga2)
+    if ga2 is not None:
+        ga = ga + ga2
     gy = _aten.silu_backward(ga, _norm(rows, gamma, beta, mean, invstd))
     gz, gg, gb = _aten.native_batch_norm_backward(
         gy, rows, gamma, None, None, mean, invstd, True, eps, [True, True, True]
@@ -581,12 +600,13 @@ class LeanExpand(torch.autograd.Function):
         del g_cheap
         g_prim2, g_wc = _ranged_dw_back(from_rows(g_c1, n, h, w), prim4, wc, spec.cheap_groups, 1)
         del g_c1, prim4
-        g_prim_rows = to_rows(g_prim).add_(to_rows(g_prim2))
-        del g_prim2
-        g_z1, g_g1, g_b1 = _bn_act_back(g_prim_rows, z1r, g1, b1, m1, i1, eps)
-        del g_prim_rows, z1r
+        # prim feeds the main and the cheap depthwise conv: both input gradients, summed
+        # inside the BN + SiLU backward (native: no separate pass for the sum)
+        g_z1, g_g1, g_b1 = _bn_act_back(to_rows(g_prim), z1r, g1, b1, m1, i1, eps,
+                                        to_rows(g_prim2))  # fmt: skip
+        del g_prim, g_prim2, z1r
         g_x = from_rows(torch.mm(g_z1, w1), n, h, w) if ctx.needs_input_grad[1] else None
-        g_w1 = torch.mm(g_z1.t(), xr) if ctx.needs_input_grad[2] else None
+        g_w1 = _weight_grad_1x1(g_z1, xr) if ctx.needs_input_grad[2] else None
         per_grads: list[Tensor] = []
         for i in range(m):
             per_grads += [*g_se[4 * i : 4 * i + 4], g_w2[i]]

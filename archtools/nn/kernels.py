@@ -60,6 +60,14 @@ _SOURCE = r"""
 #include <stddef.h>
 #include <stdlib.h>
 
+/* Per-thread scratch: each thread's region of a shared block starts at least one 64-byte
+   cache line after the previous thread's ends (stride in floats / doubles). Without the gap
+   the two threads' per-row writes to the neighbouring ends share a line, which then moves
+   between the cores on every row (bn_stats on 32768 x 320 rows: 2.6 ms -> 1.6 ms). */
+#define PADF(n) ((((size_t)(n) + 15) & ~(size_t)15) + 16)
+#define PADD(n) ((((size_t)(n) + 7) & ~(size_t)7) + 8)
+#define GAPF 16 /* floats: one cache line before a thread's own malloc'd scratch */
+
 /* acc[c] += sum over ow of g[ow, c] * x[ow*S + j - P, c] for a block of CB channels,
    the partial sums kept in registers (CB is a constant: the loop vectorises). */
 #define BLOCK(CB)                                                                  \
@@ -257,21 +265,25 @@ static void proj_grad_row(const proj_t *p, long r, long C, float *restrict g)
     }
 }
 
-void bnsilu_reduce_rows(const float *restrict ga, const proj_t *proj, const float *restrict z,
-                        const float *restrict scale, const float *restrict shift,
-                        const float *restrict mean, float *restrict gy_out,
+void bnsilu_reduce_rows(const float *ga, const float *ga2, const proj_t *proj,
+                        const float *restrict z, const float *restrict scale,
+                        const float *restrict shift, const float *restrict mean, float *gy_out,
                         double *restrict s1, double *restrict s2, long C, long r0, long r1)
 {
     /* gy = silu'(u) * ga written out; its column sums (and with z - mean) accumulated in
-       float over blocks of 64 rows, then in double. ga is read, or (proj) computed. */
-    float *t1 = (float *)calloc((size_t)C, sizeof(float));
-    float *t2 = (float *)calloc((size_t)C, sizeof(float));
-    float *buf = (float *)malloc((size_t)C * 3 * sizeof(float));
-    if (!t1 || !t2 || !buf) { free(t1); free(t2); free(buf); return; }
-    float *act = buf + C, *sg = buf + 2 * C;
+       float over blocks of 64 rows, then in double. ga is read (plus ga2, summed row by row
+       into a buffer first: gy_out may then be ga's or ga2's memory), or (proj) computed. */
+    float *blk = (float *)calloc((size_t)C * 5 + 2 * GAPF, sizeof(float));
+    if (!blk) return;
+    float *t1 = blk + GAPF, *t2 = t1 + C, *buf = t2 + C, *act = buf + C, *sg = buf + 2 * C;
     for (long r = r0; r < r1; ++r) {
         const float *gr, *zr = z + (size_t)r * C;
-        if (proj) { proj_grad_row(proj, r, C, buf); gr = buf; } else gr = ga + (size_t)r * C;
+        if (proj) { proj_grad_row(proj, r, C, buf); gr = buf; }
+        else if (ga2) {
+            const float *a = ga + (size_t)r * C, *b = ga2 + (size_t)r * C;
+            for (long c = 0; c < C; ++c) buf[c] = a[c] + b[c];
+            gr = buf;
+        } else gr = ga + (size_t)r * C;
         float *out = gy_out + (size_t)r * C;
         silu_row(zr, scale, shift, act, sg, C);
         for (long c = 0; c < C; ++c) {  /* silu'(u) = s + u s (1 - s) = s + a (1 - s) */
@@ -286,7 +298,7 @@ void bnsilu_reduce_rows(const float *restrict ga, const proj_t *proj, const floa
             }
         }
     }
-    free(t1); free(t2); free(buf);
+    free(blk);
 }
 
 /* per-sample column sums of a over rows [r0, r1) into pool (N, C) (double; float blocks
@@ -404,9 +416,9 @@ void bnsilu_apply_rows(float *restrict gz, const float *restrict z,
 #define RECORD_TEAM(used, k) used = (k)
 #endif
 
-static void add_parts(float *dst, const float *parts, int nt, size_t n) {
+static void add_parts(float *dst, const float *parts, int nt, size_t n, size_t stride) {
     for (int t = 0; t < nt; ++t)
-        for (size_t i = 0; i < n; ++i) dst[i] += parts[(size_t)t * n + i];
+        for (size_t i = 0; i < n; ++i) dst[i] += parts[(size_t)t * stride + i];
 }
 
 int dw_wgrad(const float *x, const float *g, float *acc, long N, long H, long W, long C,
@@ -414,18 +426,18 @@ int dw_wgrad(const float *x, const float *g, float *acc, long N, long H, long W,
 {
     long rows = N * Ho;
     int nt = NT_MAX();
-    size_t n = (size_t)K * K * C;
-    float *parts = (float *)calloc((size_t)nt * n, sizeof(float));
+    size_t n = (size_t)K * K * C, st = PADF(n);
+    float *parts = (float *)calloc((size_t)nt * st, sizeof(float));
     if (!parts) return 1;
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
         THREAD_ID(t, k);
         RECORD_TEAM(used, k);
-        dw_wgrad_rows(x, g, parts + (size_t)t * n, N, H, W, C, L, Ho, Wo, K, S, P,
+        dw_wgrad_rows(x, g, parts + (size_t)t * st, N, H, W, C, L, Ho, Wo, K, S, P,
                       rows * t / k, rows * (t + 1) / k);
     }
-    add_parts(acc, parts, used, n);
+    add_parts(acc, parts, used, n, st);
     free(parts);
     return 0;
 }
@@ -433,22 +445,23 @@ int dw_wgrad(const float *x, const float *g, float *acc, long N, long H, long W,
 int bn_stats(const float *z, double *s, double *sq, long R, long C, long par)
 {
     int nt = NT_MAX();
-    double *ps = (double *)calloc((size_t)nt * C * 2, sizeof(double));
-    float *pt = (float *)calloc((size_t)nt * C * 2, sizeof(float));
+    size_t sd = PADD(2 * C), sf = PADF(2 * C);
+    double *ps = (double *)calloc((size_t)nt * sd, sizeof(double));
+    float *pt = (float *)calloc((size_t)nt * sf, sizeof(float));
     if (!ps || !pt) { free(ps); free(pt); return 1; }
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
         THREAD_ID(t, k);
         RECORD_TEAM(used, k);
-        size_t o = (size_t)t * 2 * C;
-        bn_stats_rows(z, z, ps + o, ps + o + C, pt + o, pt + o + C, C,
-                      R * t / k, R * (t + 1) / k);
+        double *pd = ps + (size_t)t * sd;
+        float *pf = pt + (size_t)t * sf;
+        bn_stats_rows(z, z, pd, pd + C, pf, pf + C, C, R * t / k, R * (t + 1) / k);
     }
     for (int t = 0; t < used; ++t)
         for (long c = 0; c < C; ++c) {
-            s[c] += ps[(size_t)t * 2 * C + c];
-            sq[c] += ps[(size_t)t * 2 * C + C + c];
+            s[c] += ps[(size_t)t * sd + c];
+            sq[c] += ps[(size_t)t * sd + C + c];
         }
     free(ps); free(pt);
     return 0;
@@ -458,20 +471,20 @@ int silu_pool(const float *z, const float *scale, const float *shift, double *po
               long C, long N, long hw, long par)
 {
     int nt = NT_MAX();
-    size_t n = (size_t)N * C;
-    double *pp = (double *)calloc((size_t)nt * n, sizeof(double));
-    float *pt = (float *)calloc((size_t)nt * C * 2, sizeof(float));
+    size_t n = (size_t)N * C, sd = PADD(n), sf = PADF(2 * C);
+    double *pp = (double *)calloc((size_t)nt * sd, sizeof(double));
+    float *pt = (float *)calloc((size_t)nt * sf, sizeof(float));
     if (!pp || !pt) { free(pp); free(pt); return 1; }
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
         THREAD_ID(t, k);
         RECORD_TEAM(used, k);
-        silu_pool_rows(z, scale, shift, pp + (size_t)t * n, pt + (size_t)t * 2 * C,
-                       pt + (size_t)t * 2 * C + C, C, hw, R * t / k, R * (t + 1) / k);
+        silu_pool_rows(z, scale, shift, pp + (size_t)t * sd, pt + (size_t)t * sf,
+                       pt + (size_t)t * sf + C, C, hw, R * t / k, R * (t + 1) / k);
     }
     for (int t = 0; t < used; ++t)
-        for (size_t i = 0; i < n; ++i) pool[i] += pp[(size_t)t * n + i];
+        for (size_t i = 0; i < n; ++i) pool[i] += pp[(size_t)t * sd + i];
     free(pp); free(pt);
     return 0;
 }
@@ -485,10 +498,12 @@ int proj_forward(const float *z, const float *scale, const float *shift, const f
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
         THREAD_ID(t, k);
-        float *buf = (float *)malloc((size_t)C * sizeof(float));
-        if (buf) proj_fwd_rows(z, scale, shift, &p, z2, buf, C, add, R * t / k, R * (t + 1) / k);
+        float *blk = (float *)malloc(((size_t)C + 2 * GAPF) * sizeof(float));
+        if (blk)
+            proj_fwd_rows(z, scale, shift, &p, z2, blk + GAPF, C, add, R * t / k,
+                          R * (t + 1) / k);
         else fail = 1;
-        free(buf);
+        free(blk);
     }
     return fail;
 }
@@ -499,21 +514,21 @@ int proj_backward(const float *z, const float *scale, const float *shift, const 
 {
     proj_t p = {gz2, NULL, ends, NULL, NULL, nseg, q, hw};
     int nt = NT_MAX(), fail = 0;
-    size_t n = (size_t)N * q * C;
-    float *parts = (float *)calloc((size_t)nt * n, sizeof(float));
+    size_t n = (size_t)N * q * C, st = PADF(n);
+    float *parts = (float *)calloc((size_t)nt * st, sizeof(float));
     if (!parts) return 1;
     int used = 1;
 #pragma omp parallel num_threads(nt) if (nt > 1)
     {
         THREAD_ID(t, k);
         RECORD_TEAM(used, k);
-        float *buf = (float *)malloc((size_t)C * sizeof(float));
-        if (buf) proj_back_rows(z, scale, shift, &p, parts + (size_t)t * n, buf, C,
+        float *blk = (float *)malloc(((size_t)C + 2 * GAPF) * sizeof(float));
+        if (blk) proj_back_rows(z, scale, shift, &p, parts + (size_t)t * st, blk + GAPF, C,
                                 R * t / k, R * (t + 1) / k);
         else fail = 1;
-        free(buf);
+        free(blk);
     }
-    add_parts(tt, parts, used, n);
+    add_parts(tt, parts, used, n, st);
     free(parts);
     return fail;
 }
@@ -530,13 +545,14 @@ int silu_affine(const float *z, float *a, const float *scale, const float *shift
     return 0;
 }
 
-static int bnsilu_backward_p(const float *ga, const proj_t *proj, const float *z,
-                             const float *scale, const float *shift, const float *mean,
-                             const float *gamma, const float *invstd, float *gz, double *s1,
-                             double *s2, long R, long C, long par)
+static int bnsilu_backward_p(const float *ga, const float *ga2, const proj_t *proj,
+                             const float *z, const float *scale, const float *shift,
+                             const float *mean, const float *gamma, const float *invstd,
+                             float *gz, double *s1, double *s2, long R, long C, long par)
 {
     int nt = NT_MAX();
-    double *ps = (double *)calloc((size_t)nt * C * 2, sizeof(double));
+    size_t sd = PADD(2 * C);
+    double *ps = (double *)calloc((size_t)nt * sd, sizeof(double));
     float *k3 = (float *)malloc((size_t)C * 3 * sizeof(float));
     if (!ps || !k3) { free(ps); free(k3); return 1; }
     int used = 1;
@@ -545,15 +561,15 @@ static int bnsilu_backward_p(const float *ga, const proj_t *proj, const float *z
         THREAD_ID(t, k);
         RECORD_TEAM(used, k);
         long r0 = R * t / k, r1 = R * (t + 1) / k;
-        bnsilu_reduce_rows(ga, proj, z, scale, shift, mean, gz, ps + (size_t)t * 2 * C,
-                           ps + (size_t)t * 2 * C + C, C, r0, r1);
+        bnsilu_reduce_rows(ga, ga2, proj, z, scale, shift, mean, gz, ps + (size_t)t * sd,
+                           ps + (size_t)t * sd + C, C, r0, r1);
 #pragma omp barrier
 #pragma omp single
         {
             for (int u = 0; u < used; ++u)
                 for (long c = 0; c < C; ++c) {
-                    s1[c] += ps[(size_t)u * 2 * C + c];
-                    s2[c] += ps[(size_t)u * 2 * C + C + c];
+                    s1[c] += ps[(size_t)u * sd + c];
+                    s2[c] += ps[(size_t)u * sd + C + c];
                 }
             for (long c = 0; c < C; ++c) {  /* gz = ka * gy + kb * z + kc */
                 double inv = invstd[c], ka = (double)gamma[c] * inv;
@@ -568,12 +584,15 @@ static int bnsilu_backward_p(const float *ga, const proj_t *proj, const float *z
     return 0;
 }
 
-int bnsilu_backward(const float *ga, const float *z, const float *scale, const float *shift,
-                    const float *mean, const float *gamma, const float *invstd, float *gz,
-                    double *s1, double *s2, long R, long C, long par)
+/* ga2 (may be NULL): a second gradient of the activation, added to ga; gz may then be the
+   memory of ga or ga2 (it is written row by row after both are read) */
+int bnsilu_backward(const float *ga, const float *ga2, const float *z, const float *scale,
+                    const float *shift, const float *mean, const float *gamma,
+                    const float *invstd, float *gz, double *s1, double *s2, long R, long C,
+                    long par)
 {
-    return bnsilu_backward_p(ga, NULL, z, scale, shift, mean, gamma, invstd, gz, s1, s2, R, C,
-                             par);
+    return bnsilu_backward_p(ga, ga2, NULL, z, scale, shift, mean, gamma, invstd, gz, s1, s2,
+                             R, C, par);
 }
 
 /* bnsilu_backward with the gradient of a computed from a narrow projection (proj_t) */
@@ -584,7 +603,8 @@ int bnsilu_proj_backward(const float *gz2, const float *w, const long *ends, con
                          long C, long nseg, long q, long hw, long par)
 {
     proj_t p = {gz2, w, ends, m, gpool, nseg, q, hw};
-    return bnsilu_backward_p(NULL, &p, z, scale, shift, mean, gamma, invstd, gz, s1, s2, R, C,
+    return bnsilu_backward_p(NULL, NULL, &p, z, scale, shift, mean, gamma, invstd, gz, s1, s2,
+                             R, C,
                              par);
 }
 """
@@ -649,7 +669,7 @@ def _compile() -> ctypes.CDLL:
         "dw_wgrad": [ptr] * 3 + [long] * 11,
         "bn_stats": [ptr] * 3 + [long] * 3,
         "silu_affine": [ptr] * 4 + [long] * 3,
-        "bnsilu_backward": [ptr] * 10 + [long] * 3,
+        "bnsilu_backward": [ptr] * 11 + [long] * 3,
         "silu_pool": [ptr] * 4 + [long] * 5,
         "proj_forward": [ptr] * 7 + [long] * 7,
         "proj_backward": [ptr] * 6 + [long] * 7,
@@ -845,6 +865,7 @@ def bn_silu_backward(
     mean: Tensor,
     invstd: Tensor,
     proj: tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None = None,
+    ga2: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Gradients (input, gamma, beta) of ``silu(BN(rows))`` with batch statistics, two passes.
 
@@ -859,6 +880,25 @@ def bn_silu_backward(
             :func:`proj_forward` (times ``mult``) and a mean pool whose gradient, divided by
             the pixels per sample, is ``gpool`` (n, C); the activation's gradient
             ``mult * (gz2 projected back) + gpool`` is computed on the fly, never stored.
+        ga2: a second gradient of the activation (same shape as ``ga``; not with
+            ``proj``), added to ``ga`` in the first pass (no separate sum is stored). The
+            input gradient is then written into ``ga2``'s memory, which the caller gives
+            up (the activation feeds two convolutions: their input gradients are ``ga``
+            and ``ga2``).
+
+    Example:
+        >>> z = torch.randn(6, 4, dtype=torch.float64, requires_grad=True)
+        >>> g, b = torch.rand(4) + 0.5, torch.randn(4)
+        >>> ga, ga2 = torch.randn(6, 4), torch.randn(6, 4)
+        >>> bn = torch.nn.functional.batch_norm
+        >>> y = torch.nn.functional.silu(bn(z, None, None, g.double(), b.double(), True))
+        >>> ref = torch.autograd.grad(y, z, (ga + ga2).double())[0].float()
+        >>> zf = z.detach().float()
+        >>> m, v = zf.mean(0), zf.var(0, unbiased=False)
+        >>> inv = torch.rsqrt(v + 1e-5)
+        >>> got = bn_silu_backward(ga, zf, g, b, m, inv, ga2=ga2.clone())[0] if available() else ref
+        >>> bool(torch.allclose(got, ref, atol=1e-4))
+        True
     """
     lib = _lib_or_raise()
     t0 = time.perf_counter()
@@ -868,13 +908,17 @@ def bn_silu_backward(
     stats = [t.contiguous() for t in (scale, shift, mean, gamma, invstd)]
     s1 = torch.zeros(c, dtype=torch.float64)
     s2 = torch.zeros(c, dtype=torch.float64)
-    gz = torch.empty_like(rows)
+    if proj is not None and ga2 is not None:
+        raise ValueError("bn_silu_backward: ga2 is for a read gradient, not with proj")
+    second = None if ga2 is None else ga2.contiguous()
+    gz = torch.empty_like(rows) if second is None else second
     tail = [gz.data_ptr(), s1.data_ptr(), s2.data_ptr(), r, c]
     if proj is None:
         assert ga is not None
         ga = ga.contiguous()
-        rc = lib.bnsilu_backward(ga.data_ptr(), rows.data_ptr(), *[t.data_ptr() for t in stats],
-                                 *tail, _par(r * c))  # fmt: skip
+        rc = lib.bnsilu_backward(ga.data_ptr(), None if second is None else second.data_ptr(),
+                                 rows.data_ptr(), *[t.data_ptr() for t in stats], *tail,
+                                 _par(r * c))  # fmt: skip
     else:
         gz2, weight, ends, mult, gpool = (t.contiguous() for t in proj)
         nseg, q = ends.shape[0], weight.shape[0]
