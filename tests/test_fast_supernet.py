@@ -175,17 +175,23 @@ def test_lean_recompute_equals_naive_and_keeps_less() -> None:
     """Chunks above ``checkpoint_mb`` keep only z1 and recompute their depthwise convs."""
     names = ["k3_e1_g3", "k3_e3_g5", "k3_e6_g3", "k7_e3_g5", "k7_e1_g3", "skip"]
     naive, lean = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0)
+    _, part = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0)  # the K=7 chunk keeps
     _, keep = _pair(1, names, checkpoint="lean")
-    for m in (naive, lean, keep):
+    lean.keep_largest = 0
+    assert part.keep_largest == 1
+    for m in (naive, lean, part, keep):
         m.double()
     x = torch.randn(2, 16, 10, 10, dtype=torch.float64)
     alpha = torch.rand(len(names), dtype=torch.float64) + 0.5
     y0, g0 = _step(naive, x, alpha, lambda a: a)
-    y1, g1 = _step(lean, x, alpha, lambda a: a)
-    _close([y0, *g0], [y1, *g1], rtol=1e-10, atol=1e-11)
+    for m in (lean, part):
+        y1, g1 = _step(m, x, alpha, lambda a: a)
+        _close([y0, *g0], [y1, *g1], rtol=1e-10, atol=1e-11)
     _buffers_close(naive, lean)  # statistics advanced once: the recompute leaves them alone
     w = alpha.detach()
-    assert _saved_bytes(lean, x, w) < 0.75 * _saved_bytes(keep, x, w)
+    saved = [_saved_bytes(m, x, w) for m in (lean, part, keep)]
+    assert saved[0] < 0.75 * saved[2]
+    assert saved[0] < saved[1] < saved[2]  # the K=3 chunk recomputes, the K=7 one keeps
 
 
 def test_lean_fused_projection_equals_aten_path(monkeypatch: pytest.MonkeyPatch) -> None:

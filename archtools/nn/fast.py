@@ -31,7 +31,9 @@ K = 3). What a training step keeps for its backward pass is set by ``checkpoint`
   16 MiB: the 64x64 layers 0 and 1 at 128x128 input) keeps only its input; its backward
   recomputes the expansion 1x1 and the three depthwise convs from it, but not the
   statistics, Squeeze-Excite or projection, which a whole recomputation would redo
-  (``reports/bench-supernet.md`` measures both). On other devices (and for odd widths,
+  (``reports/bench-supernet.md`` measures both). The chunk of the layer's largest
+  depthwise kernel (:data:`KEEP_LARGEST`) keeps its conv outputs anyway: its 7x7 convs
+  cost the most to run again. On other devices (and for odd widths,
   which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
 - ``"all"``: every chunk under activation checkpointing of the autograd path (only its
   input is kept; its forward is recomputed), a chunk whose expanded tensor exceeds
@@ -99,6 +101,11 @@ pixels (8x8; at 128x128 input, layers 5-15). There each op costs more in its fix
 than in its arithmetic: one chunk instead of three is a third of the calls for 1.8x the
 (small) main depthwise arithmetic; the depthwise weight gradients are still computed per
 true kernel. ``reports/bench-supernet.md`` measures it."""
+KEEP_LARGEST = 1
+"""Under ``lean``, this many chunks of a layer, those of the largest depthwise kernels, keep
+their conv outputs even above ``checkpoint_mb`` (the others recompute theirs). At 128x128,
+batch 8 this keeps the 7x7 chunks of layers 0 and 1: about 130 MiB more at the peak for
+a step 5-10% shorter (paced pairs of steps; ``reports/bench-supernet.md``)."""
 DEFAULT_SPLIT_MB: float | None = 4.0
 """Finer recomputation: a checkpointed chunk whose expanded tensor exceeds this many MiB is
 run as several checkpointed pieces (consecutive candidates, each piece under the limit where
@@ -392,6 +399,9 @@ class FastMixedLayer(MixedLayer):
         checkpoint_mb: the ``auto`` threshold.
         merge_px: lean CPU training steps run the layer as one chunk when its input has at
             most this many pixels (default :data:`MERGE_PX`; 0: never).
+        keep_largest: under ``lean``, chunks of this many of the largest depthwise kernels
+            keep their conv outputs above ``checkpoint_mb`` (default :data:`KEEP_LARGEST`;
+            0: every large chunk recomputes).
     """
 
     def __init__(
@@ -415,6 +425,7 @@ class FastMixedLayer(MixedLayer):
         self.checkpoint_mb = float(checkpoint_mb)
         self.split_mb = None if split_mb is None else float(split_mb)
         self.merge_px = MERGE_PX
+        self.keep_largest = KEEP_LARGEST
         self.active: list[bool] = [True] * len(self.blocks)
         self._chunks: list[_Chunk] | None = None
         self._merged: list[_Chunk] | None = None
@@ -523,10 +534,16 @@ class FastMixedLayer(MixedLayer):
                 return _chunk_forward(ch, x, w, self.training, True)
             if not (self._lean_step(x) and _lean_ok(ch)):  # elsewhere "lean" trains as "all"
                 return self._run_pieces(ch, x, w)
-            return _lean_chunk_forward(ch, x, w, self._mib(ch.mid_total, x) > self.checkpoint_mb)
+            big = self._mib(ch.mid_total, x) > self.checkpoint_mb
+            return _lean_chunk_forward(ch, x, w, big and not self._keeps(ch))
         if not self._wants_checkpoint(ch, x):
             return _chunk_forward(ch, x, w, self.training, True)
         return self._run_pieces(ch, x, w)
+
+    def _keeps(self, ch: _Chunk) -> bool:
+        """Whether ``ch`` is one of the :attr:`keep_largest` chunks of the largest kernels."""
+        kernels = sorted({_k(c.blocks[0].dw) for c in self.chunks()}, reverse=True)
+        return _k(ch.blocks[0].dw) in kernels[: self.keep_largest]
 
     def _run_pieces(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
         out: Tensor | None = None
