@@ -158,6 +158,7 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
                 if a.grad is not None:
                     grads[f"alpha.{i}"] = a.grad.detach().float().cpu()
             torch.save({"out": out.detach().float().cpu(), "grads": grads}, args["dump"])
+            del grads  # not held through the timed steps (it would count in their peak)
     wait()
     timed, timed_cpu = walls[args["warmup"] :], cpus[args["warmup"] :]
     peak = _rss_mib()  # before the untimed profile steps below
