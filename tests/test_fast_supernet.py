@@ -175,10 +175,10 @@ def test_lean_recompute_equals_naive_and_keeps_less() -> None:
     """Chunks above ``checkpoint_mb`` keep only z1 and recompute their depthwise convs."""
     names = ["k3_e1_g3", "k3_e3_g5", "k3_e6_g3", "k7_e3_g5", "k7_e1_g3", "skip"]
     naive, lean = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0)
-    _, part = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0)  # the K=7 chunk keeps
+    _, part = _pair(1, names, checkpoint="lean", checkpoint_mb=0.0)
     _, keep = _pair(1, names, checkpoint="lean")
-    lean.keep_largest = 0
-    assert part.keep_largest == 1
+    assert lean.keep_largest == 0  # the default: every large chunk recomputes
+    part.keep_largest = 1  # the K=7 chunk keeps its conv outputs
     for m in (naive, lean, part, keep):
         m.double()
     x = torch.randn(2, 16, 10, 10, dtype=torch.float64)

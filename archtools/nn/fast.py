@@ -31,9 +31,9 @@ K = 3). What a training step keeps for its backward pass is set by ``checkpoint`
   16 MiB: the 64x64 layers 0 and 1 at 128x128 input) keeps only its input; its backward
   recomputes the expansion 1x1 and the three depthwise convs from it, but not the
   statistics, Squeeze-Excite or projection, which a whole recomputation would redo
-  (``reports/bench-supernet.md`` measures both). The chunk of the layer's largest
-  depthwise kernel (:data:`KEEP_LARGEST`) keeps its conv outputs anyway: its 7x7 convs
-  cost the most to run again. On other devices (and for odd widths,
+  (``reports/bench-supernet.md`` measures both). :data:`KEEP_LARGEST` (off by default)
+  lets the chunks of the largest depthwise kernels keep their conv outputs anyway (their
+  7x7 convs cost the most to run again): memory for time. On other devices (and for odd widths,
   which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
 - ``"all"``: every chunk under activation checkpointing of the autograd path (only its
   input is kept; its forward is recomputed), a chunk whose expanded tensor exceeds
@@ -101,11 +101,13 @@ pixels (8x8; at 128x128 input, layers 5-15). There each op costs more in its fix
 than in its arithmetic: one chunk instead of three is a third of the calls for 1.8x the
 (small) main depthwise arithmetic; the depthwise weight gradients are still computed per
 true kernel. ``reports/bench-supernet.md`` measures it."""
-KEEP_LARGEST = 1
+KEEP_LARGEST = 0
 """Under ``lean``, this many chunks of a layer, those of the largest depthwise kernels, keep
-their conv outputs even above ``checkpoint_mb`` (the others recompute theirs). At 128x128,
-batch 8 this keeps the 7x7 chunks of layers 0 and 1: about 130 MiB more at the peak for
-a step 5-10% shorter (paced pairs of steps; ``reports/bench-supernet.md``)."""
+their conv outputs even above ``checkpoint_mb`` (the others recompute theirs). 1 keeps the
+7x7 chunks of layers 0 and 1 at 128x128: in two processes taking steps in turn, a step
+5-10% shorter for 130-160 MiB more peak memory; in ``archtools bench supernet`` 200-400
+MiB more (memory_ratio 0.31-0.36 against 0.27, over the goal of 0.34 once in six runs)
+and no speedup beyond the machine's noise (``reports/bench-supernet.md``). Hence 0."""
 DEFAULT_SPLIT_MB: float | None = 4.0
 """Finer recomputation: a checkpointed chunk whose expanded tensor exceeds this many MiB is
 run as several checkpointed pieces (consecutive candidates, each piece under the limit where
