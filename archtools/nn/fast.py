@@ -105,9 +105,10 @@ KEEP_LARGEST = 0
 """Under ``lean``, this many chunks of a layer, those of the largest depthwise kernels, keep
 their conv outputs even above ``checkpoint_mb`` (the others recompute theirs). 1 keeps the
 7x7 chunks of layers 0 and 1 at 128x128: in two processes taking steps in turn, a step
-5-10% shorter for 130-160 MiB more peak memory; in ``archtools bench supernet`` 200-400
-MiB more (memory_ratio 0.31-0.36 against 0.27, over the goal of 0.34 once in six runs)
-and no speedup beyond the machine's noise (``reports/bench-supernet.md``). Hence 0."""
+5-10% shorter for 130-160 MiB more peak memory; in ``archtools bench supernet`` about
+260 MiB more (190-480; memory_ratio 0.31-0.36 against 0.25-0.27, over the goal of 0.34
+once in six runs) and no speedup beyond the machine's noise
+(``reports/bench-supernet.md``). Hence 0."""
 DEFAULT_SPLIT_MB: float | None = 4.0
 """Finer recomputation: a checkpointed chunk whose expanded tensor exceeds this many MiB is
 run as several checkpointed pieces (consecutive candidates, each piece under the limit where
