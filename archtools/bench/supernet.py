@@ -274,6 +274,12 @@ def _reap(proc: subprocess.Popen[str]) -> None:
         proc.wait()
 
 
+def _child_cmd(args: dict[str, Any]) -> tuple[list[str], dict[str, str]]:
+    """Command line and environment of a bench child (``args``: its JSON arguments)."""
+    cmd = [sys.executable, "-m", "archtools.bench.supernet", "--child", json.dumps(args)]
+    return cmd, {**os.environ, "OMP_NUM_THREADS": str(args["threads"])}
+
+
 def _run_paced(args: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Children that take their steps in turn (one step of each, then the next, ...).
 
@@ -281,13 +287,11 @@ def _run_paced(args: list[dict[str, Any]]) -> list[dict[str, Any]]:
     writes and reports ``ready`` after it; so the children's steps interleave in time and
     never overlap, and each keeps its own peak memory. Returns their results, in order.
     """
-    env = {**os.environ, "OMP_NUM_THREADS": str(args[0]["threads"])}
     with contextlib.ExitStack() as stack:
         errs = [stack.enter_context(tempfile.TemporaryFile("w+")) for _ in args]
         procs: list[subprocess.Popen[str]] = []
         for a, err in zip(args, errs, strict=True):
-            cmd = [sys.executable, "-m", "archtools.bench.supernet", "--child",
-                   json.dumps({**a, "paced": True})]  # fmt: skip
+            cmd, env = _child_cmd({**a, "paced": True})
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=err, text=True, env=env)  # fmt: skip
             stack.callback(_reap, proc)
@@ -324,8 +328,7 @@ def _run_paced(args: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _run_child(args: dict[str, Any]) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "archtools.bench.supernet", "--child", json.dumps(args)]
-    env = {**os.environ, "OMP_NUM_THREADS": str(args["threads"])}
+    cmd, env = _child_cmd(args)
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
     res: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
     return res
@@ -346,10 +349,9 @@ def run_supernet_bench(
 
     The naive and the fast child take their steps in turn (:func:`_run_paced`): naive step,
     fast step, naive step, ..., ``warmup`` untimed ones each (:data:`DEFAULT_WARMUP`), then
-    ``steps`` timed ones. So a
-    drift of the shared machine reaches both alike; ``speedup_pairs`` is the median of the
-    ratios of the steps taken one after the other. The pruned network and the two
-    survivors-only ones take their steps in turn the same way.
+    ``steps`` timed ones. So a drift of the shared machine reaches both alike;
+    ``speedup_pairs`` is the median of the ratios of the steps taken one after the other.
+    The pruned network and the two survivors-only ones take their steps in turn the same way.
     """
     threads = threads or (os.cpu_count() or 1)
     common = {

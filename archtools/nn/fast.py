@@ -33,8 +33,8 @@ K = 3). What a training step keeps for its backward pass is set by ``checkpoint`
   statistics, Squeeze-Excite or projection, which a whole recomputation would redo
   (``reports/bench-supernet.md`` measures both). :data:`KEEP_LARGEST` (off by default)
   lets the chunks of the largest depthwise kernels keep their conv outputs anyway (their
-  7x7 convs cost the most to run again): memory for time. On other devices (and for odd widths,
-  which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
+  7x7 convs cost the most to run again): memory for time. On other devices (and for odd
+  widths, which ``fpgnas-v1`` does not have) ``"lean"`` trains as ``"all"``.
 - ``"all"``: every chunk under activation checkpointing of the autograd path (only its
   input is kept; its forward is recomputed), a chunk whose expanded tensor exceeds
   ``split_mb`` (default 4 MiB) in pieces of consecutive candidates, so that the backward
@@ -104,11 +104,9 @@ true kernel. ``reports/bench-supernet.md`` measures it."""
 KEEP_LARGEST = 0
 """Under ``lean``, this many chunks of a layer, those of the largest depthwise kernels, keep
 their conv outputs even above ``checkpoint_mb`` (the others recompute theirs). 1 keeps the
-7x7 chunks of layers 0 and 1 at 128x128: in two processes taking steps in turn, a step
-5-10% shorter for 130-160 MiB more peak memory; in ``archtools bench supernet`` about
-260 MiB more (190-480; memory_ratio 0.31-0.36 against 0.25-0.27, over the goal of 0.34
-once in six runs) and no speedup beyond the machine's noise
-(``reports/bench-supernet.md``). Hence 0."""
+7x7 chunks of layers 0 and 1 at 128x128: more peak memory and, in ``archtools bench
+supernet``, no speedup beyond the machine's noise (figures in ``reports/bench-supernet.md``).
+Hence 0."""
 DEFAULT_SPLIT_MB: float | None = 4.0
 """Finer recomputation: a checkpointed chunk whose expanded tensor exceeds this many MiB is
 run as several checkpointed pieces (consecutive candidates, each piece under the limit where
