@@ -213,6 +213,33 @@ def test_lean_fused_projection_equals_aten_path(monkeypatch: pytest.MonkeyPatch)
     _buffers_close(fused, unfused)
 
 
+@pytest.mark.parametrize(("layer", "recompute"), [(0, False), (0, True), (1, True)])
+def test_lean_native_depthwise_equals_onednn_path(
+    monkeypatch: pytest.MonkeyPatch, layer: int, recompute: bool
+) -> None:
+    """float32 on a 16x16 plane: the depthwise convs in ``kernels.dw_act`` (the activation
+    applied on the fly, statistics summed as written, the stride-1 input gradient) against
+    the same step through oneDNN convs, and against naive."""
+    from archtools.nn import fast_lean, kernels
+
+    if not kernels.available():
+        pytest.skip(f"native kernels not available: {kernels.load_error()}")
+    names = ["k3_e1_g3", "k3_e3_g5", "k5_e6_g5", "k7_e3_g3", "k7_e6_g5", "skip"]
+    naive, native = _pair(layer, names, checkpoint="lean", checkpoint_mb=0.0 if recompute else 1e3)
+    onednn = copy.deepcopy(native)
+    x = torch.randn(2, LAYERS[layer].cin, 16, 16)
+    alpha = torch.rand(len(names)) + 0.5
+    assert fast_lean.DW_ACT_MIN_PX <= 16 * 16  # the native path runs here
+    y0, g0 = _step(native, x, alpha, lambda a: a)
+    monkeypatch.setattr(fast_lean, "DW_ACT_MIN_PX", 10**9)
+    y1, g1 = _step(onednn, x, alpha, lambda a: a)
+    _close([y0, *g0], [y1, *g1], rtol=1e-4, atol=1e-5)  # float32 summation orders differ
+    _buffers_close(native, onednn)
+    y2, g2 = _step(naive, x, alpha, lambda a: a)
+    assert torch.allclose(y0, y2, rtol=1e-4, atol=1e-5)
+    _close(g0, g2, rtol=1e-3, atol=1e-4)
+
+
 @pytest.mark.parametrize(
     ("layer", "names", "size"),
     [

@@ -152,3 +152,53 @@ def test_fused_projection_kernels_match_autograd(n: int, hw: int) -> None:
     torch.testing.assert_close(gz.double(), want_z, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(g_gamma.double(), want_g, rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(g_beta.double(), want_b, rtol=1e-4, atol=1e-3)
+
+
+DW_ACT_CASES = [  # (n, channels, h, w, [(kernel, stride)]): channel tails, odd sizes, pairs
+    (2, 20, 5, 6, [(3, 2)]), (3, 37, 9, 7, [(5, 1), (7, 2)]), (2, 64, 8, 8, [(7, 1), (3, 1)]),
+    (1, 16, 1, 3, [(7, 1)]), (2, 33, 7, 7, [(1, 1), (5, 2)]), (2, 48, 13, 10, [(5, 1), (7, 1)]),
+    (2, 640, 29, 29, [(3, 1), (7, 2)]),  # a 4 MiB+ output (streaming stores), and a small one
+    (1, 1600, 40, 40, [(7, 1)]),  # two channel groups per sample
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("n", "c", "h", "w", "convs"), DW_ACT_CASES)
+@pytest.mark.parametrize("act", [True, False])
+def test_dw_act_matches_conv_of_the_activation(
+    n: int, c: int, h: int, w: int, convs: list[tuple[int, int]], act: bool
+) -> None:
+    """Depthwise convs of silu(z * scale + shift) (or of z) and their batch statistics."""
+    gen = torch.Generator().manual_seed(n * 1000 + c + h)
+    z = torch.randn(n * h * w, c, generator=gen)
+    sc, sh = torch.rand(c, generator=gen) + 0.5, torch.randn(c, generator=gen)
+    weights = [(torch.randn(c, 1, k, k, generator=gen), s) for k, s in convs]
+    a = torch.nn.functional.silu(z * sc + sh) if act else z
+    a4 = a.view(n, h, w, c).permute(0, 3, 1, 2)
+    got = kernels.dw_act(z, (n, h, w), sc if act else None, sh if act else None, weights)
+    assert len(got) == len(weights)
+    for (out, mean, var), (wt, s) in zip(got, weights, strict=True):
+        ref = torch.nn.functional.conv2d(a4, wt, None, s, wt.shape[-1] // 2, 1, c)
+        ref_rows = ref.permute(0, 2, 3, 1).reshape(-1, c)
+        assert out.shape == ref_rows.shape
+        torch.testing.assert_close(out, ref_rows, rtol=1e-4, atol=1e-4)
+        assert mean is not None and var is not None
+        torch.testing.assert_close(mean, ref_rows.mean(0), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(var, ref_rows.var(0, unbiased=False), rtol=1e-4, atol=1e-5)
+    [(out, mean, var)] = kernels.dw_act(z, (n, h, w), sc, sh, weights[:1], stats=False)
+    assert mean is None and var is None and out.shape[1] == c
+
+
+def test_dw_act_threads_alike() -> None:
+    """The work items (sample, channel group) are each written by one thread: same bits."""
+    z = torch.randn(4 * 20 * 20, 96)
+    sc, sh, wt = torch.rand(96), torch.randn(96), torch.randn(96, 1, 7, 7)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        [(o1, m1, v1)] = kernels.dw_act(z, (4, 20, 20), sc, sh, [(wt, 1)])
+        torch.set_num_threads(2)
+        [(o2, m2, v2)] = kernels.dw_act(z, (4, 20, 20), sc, sh, [(wt, 1)])
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(o1, o2) and m1 is not None and m2 is not None and v1 is not None
+    assert torch.equal(m1, m2) and v2 is not None and torch.equal(v1, v2)

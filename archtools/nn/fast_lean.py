@@ -141,6 +141,53 @@ def _stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, T
     return mean, invstd
 
 
+def _given_stats(
+    mean: Tensor | None, var: Tensor | None, parts: Sequence[BNPart], eps: float, count: int
+) -> tuple[Tensor, Tensor]:
+    """:func:`_stats` from a batch mean and biased variance summed elsewhere (:func:`_conv_act`)."""
+    assert mean is not None and var is not None
+    _advance_running(parts, mean, var, count)
+    return mean, torch.rsqrt(var + eps)
+
+
+DW_ACT_MIN_PX = 256
+"""Chunks whose input has at least this many pixels (16x16; at 128x128 input, layers 0-4)
+run their depthwise convs through :func:`~archtools.nn.kernels.dw_act`: each conv applies
+its input's BN + SiLU on the fly and sums its output's statistics as it writes it (three
+passes over memory fewer than activation, oneDNN conv and statistics; the Ghost cheap conv
+and the main depthwise conv of the primary half read the expansion in one pass). On
+(8, 320, 64, 64) here: 3x3 7.1 against 12.1 ms, 7x7 9.7 against 17.7 ms, the pair 5x5 +
+7x7 14.0 against 26.8 ms. At 4x4 the padding dominates its rows (6.3 against 2.7 ms for a
+(8, 9600, 4, 4) pair) and at 8x8 it is even, hence the threshold."""
+
+
+def _conv_act(
+    spec: LeanSpec,
+    z1r: Tensor,
+    aff1: tuple[Tensor, Tensor],
+    weights: tuple[Tensor, Tensor, Tensor],
+    c_affine: Callable[[Tensor | None, Tensor | None], tuple[Tensor, Tensor]],
+    shape: tuple[int, int, int],
+    stats: bool,
+) -> tuple[tuple[Tensor, Tensor, Tensor], list[tuple[Tensor | None, Tensor | None]]]:
+    """The chunk's three depthwise convs in :func:`~archtools.nn.kernels.dw_act`.
+
+    ``c1`` (the Ghost cheap conv, weight ``wc``) and ``d_p`` (``wdp``) from the expansion's
+    activation in one pass, then ``d_c`` (``wdc``) from the activation of ``c1``, whose
+    affine map ``c_affine`` gives from ``c1``'s batch statistics (None when ``stats`` is off:
+    recomputation). ``weights``: ``(wc, wdp, wdc)``.
+
+    Returns:
+        ((c1 rows, d_p rows, d_c rows), the (mean, var) of c1, d_p and d_c, or Nones).
+    """
+    wc, wdp, wdc = weights
+    (c1r, mc, vc), (dpr, mdp, vdp) = kernels.dw_act(
+        z1r, shape, *aff1, [(wc, 1), (wdp, spec.stride)], stats
+    )
+    [(dcr, mdc, vdc)] = kernels.dw_act(c1r, shape, *c_affine(mc, vc), [(wdc, spec.stride)], stats)
+    return (c1r, dpr, dcr), [(mc, vc), (mdp, vdp), (mdc, vdc)]
+
+
 def _affine(gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> tuple[Tensor, Tensor]:
     """(scale, shift) of a batch norm with the given statistics."""
     scale = gamma * invstd
@@ -209,12 +256,19 @@ def _dw_input_grad(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> Tensor:
     """Input gradient of a depthwise conv (pad K // 2), channels-last.
 
     At stride 1 it is the forward conv of ``g4`` with the flipped kernel, which oneDNN runs
-    15-40% faster than its backward-data kernel (measured on this project's CPU).
+    15-40% faster than its backward-data kernel (measured on this project's CPU); on large
+    planes (:data:`DW_ACT_MIN_PX`) the native :func:`~archtools.nn.kernels.dw_act` runs it.
     """
     k, c = w.shape[-1], x4.shape[1]
     p = k // 2
     if stride == 1:
-        return _dw(g4.contiguous(memory_format=CHANNELS_LAST), w.flip(-1, -2), 1)
+        g4 = g4.contiguous(memory_format=CHANNELS_LAST)
+        n, _, h, wd = g4.shape
+        if h * wd >= DW_ACT_MIN_PX and _native(g4):  # native, streaming stores
+            flipped = [(w.flip(-1, -2), 1)]
+            [(gx, _, _)] = kernels.dw_act(to_rows(g4), (n, h, wd), None, None, flipped, False)
+            return from_rows(gx, n, h, wd)
+        return _dw(g4, w.flip(-1, -2), 1)
     gx = _aten.convolution_backward(
         g4, x4, w, None, [stride] * 2, [p, p], [1, 1], False, [0, 0], c, [True, False, False]
     )[0]
@@ -307,6 +361,11 @@ layers 0-3, the large ones) run Squeeze-Excite scaling, projection and their bac
 native kernels (:func:`~archtools.nn.kernels.proj_forward`): the activations of the main
 depthwise BN + SiLU are recomputed on the fly and never stored. Wider ones are compute-bound
 products that MKL serves better."""
+
+
+def _conv_fused(rows: Tensor, h: int, w: int) -> bool:
+    """Whether a chunk's depthwise convs run in :func:`~archtools.nn.kernels.dw_act`."""
+    return h * w >= DW_ACT_MIN_PX and _native(rows)
 
 
 def _fused(spec: LeanSpec, rows: Tensor) -> bool:
@@ -502,20 +561,40 @@ class LeanExpand(torch.autograd.Function):
         xr = to_rows(x.contiguous(memory_format=CHANNELS_LAST))
         z1r = torch.mm(xr, w1.t())
         groups = spec.groups
-        prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps)
-        prim4 = from_rows(prim, n, h, w)
-        c1 = _dw(prim4, wc, 1)
-        c1r = to_rows(c1)
-        cheap, mc, ic = _bn_act(c1r, gc, bc, groups[1], eps)
-        dp = _dw(prim4, wdp, s)
-        dc = _dw(from_rows(cheap, n, h, w), wdc, s)
-        del prim, prim4, cheap
-        ho, wo = dp.shape[-2:]
-        dpr, dcr = to_rows(dp), to_rows(dc)
+        given: list[tuple[Tensor, Tensor]] = []
+        if _conv_fused(z1r, h, w):
+            m1, i1 = _stats(z1r, groups[0], eps)
+            aff1 = _affine(g1, b1, m1, i1)
+            nrows = z1r.shape[0]
+
+            def c_affine(mean: Tensor | None, var: Tensor | None) -> tuple[Tensor, Tensor]:
+                given.append(_given_stats(mean, var, groups[1], eps, nrows))
+                return _affine(gc, bc, *given[0])
+
+            (c1r, dpr, dcr), st = _conv_act(
+                spec, z1r, aff1, (wc, wdp, wdc), c_affine, (n, h, w), True
+            )
+            mc, ic = given[0]
+            count = dpr.shape[0]
+            (mean_p, var_p), (mean_c, var_c) = st[1], st[2]
+            given = [_given_stats(mean_p, var_p, groups[2], eps, count),
+                     _given_stats(mean_c, var_c, groups[3], eps, count)]  # fmt: skip
+            ho, wo = (h - 1) // s + 1, (w - 1) // s + 1
+        else:
+            prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps)
+            prim4 = from_rows(prim, n, h, w)
+            c1 = _dw(prim4, wc, 1)
+            c1r = to_rows(c1)
+            cheap, mc, ic = _bn_act(c1r, gc, bc, groups[1], eps)
+            dp = _dw(prim4, wdp, s)
+            dc = _dw(from_rows(cheap, n, h, w), wdc, s)
+            del prim, prim4, cheap
+            ho, wo = dp.shape[-2:]
+            dpr, dcr = to_rows(dp), to_rows(dc)
         se = _SE.of(spec.widths, x.device)
         if _fused(spec, dpr):  # SE scale and projection in the kernels: a_p, a_c never stored
-            mdp, idp = _stats(dpr, groups[2], eps)
-            mdc, idc = _stats(dcr, groups[3], eps)
+            (mdp, idp), (mdc, idc) = given or (_stats(dpr, groups[2], eps),
+                                               _stats(dcr, groups[3], eps))  # fmt: skip
             aff_p, aff_c = _affine(gdp, bdp, mdp, idp), _affine(gdc, bdc, mdc, idc)
             pp, pc = kernels.silu_pool(dpr, *aff_p, n), kernels.silu_pool(dcr, *aff_c, n)
             ep, ec, se_saved = se.forward(pp, pc, se_params, spec.reduced)
@@ -523,8 +602,12 @@ class LeanExpand(torch.autograd.Function):
             z2 = kernels.proj_forward(dpr, *aff_p, ep, w_p, se.ends)
             kernels.proj_forward(dcr, *aff_c, ec, w_c, se.ends, out=z2)
         else:
-            ap, mdp, idp = _bn_act(dpr, gdp, bdp, groups[2], eps)
-            ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps)
+            if given:
+                (mdp, idp), (mdc, idc) = given
+                ap, ac = _act(dpr, gdp, bdp, mdp, idp), _act(dcr, gdc, bdc, mdc, idc)
+            else:
+                ap, mdp, idp = _bn_act(dpr, gdp, bdp, groups[2], eps)
+                ac, mdc, idc = _bn_act(dcr, gdc, bdc, groups[3], eps)
             ap, ac = ap.view(n, ho * wo, big_p), ac.view(n, ho * wo, big_p)
             pp, pc = ap.mean(1), ac.mean(1)
             ep, ec, se_saved = se.forward(pp, pc, se_params, spec.reduced)
@@ -559,7 +642,13 @@ class LeanExpand(torch.autograd.Function):
         g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
         xr = saved[0]
         prim4 = cheap4 = None
-        if spec.recompute:  # the convolutions again, from x and the saved statistics
+        if spec.recompute and _conv_fused(xr, h, w):  # the convolutions again
+            z1r = torch.mm(xr, w1.t())
+            (c1r, dpr, dcr), _ = _conv_act(
+                spec, z1r, _affine(g1, b1, m1, i1), (wc, wdp, wdc),
+                lambda _m, _v: _affine(gc, bc, mc, ic), (n, h, w), False,
+            )  # fmt: skip
+        elif spec.recompute:  # the convolutions again, from x and the saved statistics
             z1r = torch.mm(xr, w1.t())
             prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)
             c1r = to_rows(_dw(prim4, wc, 1))

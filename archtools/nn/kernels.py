@@ -51,12 +51,14 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
 _SOURCE = r"""
+#define _POSIX_C_SOURCE 200112L /* posix_memalign under -std=c99 */
 #include <stddef.h>
 #include <stdlib.h>
 
@@ -67,6 +69,11 @@ _SOURCE = r"""
 #define PADF(n) ((((size_t)(n) + 15) & ~(size_t)15) + 16)
 #define PADD(n) ((((size_t)(n) + 7) & ~(size_t)7) + 8)
 #define GAPF 16 /* floats: one cache line before a thread's own malloc'd scratch */
+/* dw_act's outputs larger than this (a core's L2 cache here is 2 MiB) are written with
+   streaming stores: they leave the caches before anything reads them again, and a plain
+   store first reads each line in (a third of the traffic of a pass). The same in
+   silu_affine made no difference in a training step, so it keeps plain stores. */
+#define STREAM_MIN_BYTES (4UL << 20)
 
 /* acc[c] += sum over ow of g[ow, c] * x[ow*S + j - P, c] for a block of CB channels,
    the partial sums kept in registers (CB is a constant: the loop vectorises). */
@@ -595,6 +602,193 @@ int bnsilu_backward(const float *ga, const float *ga2, const float *z, const flo
                              R, C, par);
 }
 
+/* ---- depthwise convs of a BN + SiLU activation, applied on the fly, with output sums ----
+   z: (N, H, W, C) channels-last rows; a = silu(z * scale + shift). A work item is a sample
+   n and a group of G consecutive channels (G a multiple of 16, chosen so that the item's
+   rows stay in the core's L2 cache). It walks down the input rows zero-padded by Q (the
+   largest pad), activating each row once into a ring of 2Q + 1 rows of (W + 2Q) x G floats,
+   and writes every output row whose last input row is ready: the input is read once, each
+   output is written row after row, and the activation is never stored. A conv's taps w:
+   (K * K, Cp), Cp = C rounded up to 16, zero beyond C; out: (N, Ho, Wo, C), pad K / 2,
+   stride S; with s, the per-(n, c) sums of out and out^2 (N, Cp) in double, accumulated by
+   one item only (float over a row's pixels first). */
+typedef struct {
+    const float *w;
+    float *out;
+    double *s, *sq;
+    long K, S, Ho, Wo;
+} dwconv_t;
+
+#define DW_STRIP 8           /* output pixels of a row accumulated together */
+#define DW_RING_FLOATS 262144L /* 1 MiB: an item's ring of rows stays in a core's L2 cache */
+#define DW_QMAX 7            /* largest pad (K <= 15) */
+
+/* padded input row r (0 <= r < H + 2Q) of one item into pr: Wp x G floats, zero outside;
+   the activation of z, or z itself when scale is NULL */
+static void dwact_row(const float *z, const float *scale, const float *shift, float *pr,
+                      long n, long r, long H, long W, long C, long c0, long G, long Q)
+{
+    long Wp = W + 2 * Q, nc = C - c0 < G ? C - c0 : G;
+    int inside = r >= Q && r < H + Q;
+    for (long x = 0; x < Wp; ++x) {
+        float *px = pr + x * G;
+        long c = 0;
+        if (inside && x >= Q && x < W + Q) {
+            const float *zp = z + ((size_t)(n * H + r - Q) * W + (x - Q)) * C + c0;
+            if (scale)
+                silu_row(zp, scale + c0, shift + c0, px, NULL, nc);
+            else
+                for (; c < nc; ++c) px[c] = zp[c];
+            c = nc;
+        }
+        for (; c < G; ++c) px[c] = 0.0f;
+    }
+}
+
+#if defined(__AVX512F__)
+/* one strip of DW_STRIP outputs, stride 1, kernel KK known at compile time: each input
+   vector of a tap row is loaded once and used by every output it reaches (registers) */
+#define DW_STRIP_S1(KK)                                                                      \
+    static void dw_strip_s1_##KK(const float *const *rows, long off, long G,                \
+                                 const float *w, long Cp, __m512 *acc)                      \
+    {                                                                                        \
+        for (int b = 0; b < DW_STRIP; ++b) acc[b] = _mm512_setzero_ps();                     \
+        for (int i = 0; i < KK; ++i) {                                                       \
+            const float *pr = rows[i] + off;                                                 \
+            __m512 x[DW_STRIP + KK - 1];                                                     \
+            for (int t = 0; t < DW_STRIP + KK - 1; ++t) x[t] = _mm512_load_ps(pr + t * G);  \
+            for (int j = 0; j < KK; ++j) {                                                   \
+                __m512 wv = _mm512_loadu_ps(w + (size_t)(i * KK + j) * Cp);                  \
+                for (int b = 0; b < DW_STRIP; ++b)                                           \
+                    acc[b] = _mm512_fmadd_ps(x[b + j], wv, acc[b]);                          \
+            }                                                                                \
+        }                                                                                    \
+    }
+DW_STRIP_S1(3)
+DW_STRIP_S1(5)
+DW_STRIP_S1(7)
+#endif
+
+/* output row oh of conv o for the item's channels, from its K input rows rows[i] */
+static void dwconv_row(const float *const *rows, long oh, long Q, long n, long C, long Cp,
+                       long c0, long G, const dwconv_t *o, int big)
+{
+    long K = o->K, S = o->S, d = Q - K / 2, Wo = o->Wo;
+    float *orow = o->out + (size_t)(n * o->Ho + oh) * Wo * C + c0;
+    for (long cb = 0; cb < G && c0 + cb < C; cb += 16) {
+        long nc = C - c0 - cb < 16 ? C - c0 - cb : 16;
+        const float *wb = o->w + c0 + cb;
+        float rs[16], rq[16];
+        for (int c = 0; c < 16; ++c) { rs[c] = 0.0f; rq[c] = 0.0f; }
+        for (long ow0 = 0; ow0 < Wo; ow0 += DW_STRIP) {
+            long nb = Wo - ow0 < DW_STRIP ? Wo - ow0 : DW_STRIP;
+            long off = (ow0 * S + d) * G + cb;
+#if defined(__AVX512F__)
+            __m512 acc[DW_STRIP];
+            if (S == 1 && K == 3) dw_strip_s1_3(rows, off, G, wb, Cp, acc);
+            else if (S == 1 && K == 5) dw_strip_s1_5(rows, off, G, wb, Cp, acc);
+            else if (S == 1 && K == 7) dw_strip_s1_7(rows, off, G, wb, Cp, acc);
+            else {
+                for (int b = 0; b < DW_STRIP; ++b) acc[b] = _mm512_setzero_ps();
+                for (long i = 0; i < K; ++i) {
+                    const float *pr = rows[i] + off;
+                    for (long j = 0; j < K; ++j) {
+                        __m512 wv = _mm512_loadu_ps(wb + (size_t)(i * K + j) * Cp);
+                        for (int b = 0; b < DW_STRIP; ++b)
+                            acc[b] = _mm512_fmadd_ps(_mm512_load_ps(pr + (b * S + j) * G), wv,
+                                                     acc[b]);
+                    }
+                }
+            }
+            __mmask16 m = (__mmask16)((1u << nc) - 1u);
+            __m512 vs = _mm512_loadu_ps(rs), vq = _mm512_loadu_ps(rq);
+            int stream = big && nc == 16 && ((size_t)(orow + cb) & 63) == 0;
+            for (int b = 0; b < nb; ++b) {
+                if (stream) _mm512_stream_ps(orow + (ow0 + b) * C + cb, acc[b]);
+                else _mm512_mask_storeu_ps(orow + (ow0 + b) * C + cb, m, acc[b]);
+                vs = _mm512_add_ps(vs, acc[b]);
+                vq = _mm512_fmadd_ps(acc[b], acc[b], vq);
+            }
+            _mm512_storeu_ps(rs, vs);
+            _mm512_storeu_ps(rq, vq);
+#else
+            float acc[DW_STRIP][16];
+            for (int b = 0; b < DW_STRIP; ++b)
+                for (int c = 0; c < 16; ++c) acc[b][c] = 0.0f;
+            for (long i = 0; i < K; ++i) {
+                const float *pr = rows[i] + off;
+                for (long j = 0; j < K; ++j)
+                    for (int b = 0; b < nb; ++b)
+                        for (int c = 0; c < 16; ++c)
+                            acc[b][c] += pr[(b * S + j) * G + c] * wb[(i * K + j) * Cp + c];
+            }
+            for (int b = 0; b < nb; ++b)
+                for (int c = 0; c < 16; ++c) {
+                    if (c < nc) orow[(ow0 + b) * C + cb + c] = acc[b][c];
+                    rs[c] += acc[b][c];
+                    rq[c] += acc[b][c] * acc[b][c];
+                }
+#endif
+        }
+        if (o->s) {
+            double *ds = o->s + (size_t)n * Cp + c0 + cb, *dq = o->sq + (size_t)n * Cp + c0 + cb;
+            for (int c = 0; c < nc; ++c) { ds[c] += rs[c]; dq[c] += rq[c]; }
+        }
+    }
+}
+
+/* nconv depthwise convs of silu(z * scale + shift) (of z when scale is NULL), z (N, H, W,
+   C); Q the largest pad */
+int dw_act(const float *z, const float *scale, const float *shift, const dwconv_t *convs,
+           long nconv, long N, long H, long W, long C, long Q, long par)
+{
+    long Cp = (C + 15) / 16 * 16, R = 2 * Q + 1, Wp = W + 2 * Q;
+    long G = (DW_RING_FLOATS / (R * Wp)) / 16 * 16;
+    if (G < 16) G = 16;
+    if (G > Cp) G = Cp;
+    long ngrp = (Cp + G - 1) / G, items = N * ngrp;
+    /* slack after a row: the unused lanes of a row's last strip read on (never used) */
+    size_t rowf = (size_t)Wp * G + (size_t)G * (DW_STRIP * 2 + 2 * DW_QMAX);
+    size_t ring = (size_t)R * rowf;
+    int nt = NT_MAX(), fail = 0;
+    if (Q > DW_QMAX) return 2;
+#pragma omp parallel num_threads(nt) if (nt > 1)
+    {
+        float *pl = NULL; /* 64-byte aligned: every 16-channel vector is one cache line */
+        if (posix_memalign((void **)&pl, 64, ring * sizeof(float)) == 0)
+            for (size_t k = 0; k < ring; ++k) pl[k] = 0.0f;
+        else
+            pl = NULL;
+        if (!pl) {
+#pragma omp atomic write
+            fail = 1;
+        }
+        const float *rows[2 * DW_QMAX + 1];
+#pragma omp for schedule(static)
+        for (long it = 0; it < items; ++it) {
+            if (!pl) continue;
+            long n = it / ngrp, c0 = (it % ngrp) * G;
+            for (long r = 0; r < H + 2 * Q; ++r) {
+                dwact_row(z, scale, shift, pl + (size_t)(r % R) * rowf, n, r, H, W, C, c0, G, Q);
+                for (long k = 0; k < nconv; ++k) {
+                    const dwconv_t *o = &convs[k];
+                    long top = r - (Q - o->K / 2) - o->K + 1; /* = oh * S when row oh is due */
+                    if (top < 0 || top % o->S || top / o->S >= o->Ho) continue;
+                    for (long i = 0; i < o->K; ++i)
+                        rows[i] = pl + (size_t)((top + Q - o->K / 2 + i) % R) * rowf;
+                    int big = (size_t)N * o->Ho * o->Wo * C * sizeof(float) > STREAM_MIN_BYTES;
+                    dwconv_row(rows, top / o->S, Q, n, C, Cp, c0, G, o, big);
+                }
+            }
+        }
+        free(pl);
+#if defined(__AVX512F__)
+        _mm_sfence(); /* the streaming stores are visible before the team's barrier */
+#endif
+    }
+    return fail;
+}
+
 /* bnsilu_backward with the gradient of a computed from a narrow projection (proj_t) */
 int bnsilu_proj_backward(const float *gz2, const float *w, const long *ends, const float *m,
                          const float *gpool, const float *z, const float *scale,
@@ -674,6 +868,7 @@ def _compile() -> ctypes.CDLL:
         "proj_forward": [ptr] * 7 + [long] * 7,
         "proj_backward": [ptr] * 6 + [long] * 7,
         "bnsilu_proj_backward": [ptr] * 14 + [long] * 6,
+        "dw_act": [ptr] * 4 + [long] * 7,
     }
     for name, args in signatures.items():
         fn = getattr(lib_, name)
@@ -972,3 +1167,109 @@ def dw_weight_grad(
     out = acc.t().reshape(c, 1, k, k).contiguous()
     _seconds["dw"] += time.perf_counter() - t0
     return out
+
+
+class _DWConv(ctypes.Structure):
+    """One conv of :func:`dw_act` (the C ``dwconv_t``)."""
+
+    _fields_ = [("w", ctypes.c_void_p), ("out", ctypes.c_void_p), ("s", ctypes.c_void_p),
+                ("sq", ctypes.c_void_p), ("K", ctypes.c_long), ("S", ctypes.c_long),
+                ("Ho", ctypes.c_long), ("Wo", ctypes.c_long)]  # fmt: skip
+
+
+DWOut = tuple[Tensor, Tensor | None, Tensor | None]
+"""A conv of :func:`dw_act`: output rows, batch mean and biased variance (or None)."""
+
+
+def dw_act(
+    rows: Tensor,
+    shape: tuple[int, int, int],
+    scale: Tensor | None,
+    shift: Tensor | None,
+    convs: Sequence[tuple[Tensor, int]],
+    stats: bool = True,
+) -> list[DWOut]:
+    """Depthwise convs (pad K // 2) of ``silu(rows * scale + shift)``, which is never stored.
+
+    Outputs larger than a core's cache are written with streaming stores (they leave the
+    caches before anything reads them again, and a plain store first reads each line in);
+    that is most of the gain: on (8, 320, 64, 64), 3x3 with the activation and statistics,
+    8.5 ms, 12.8 ms with plain stores, against 12.1 ms for activation, oneDNN conv and
+    statistics. With ``scale`` None the convs are of ``rows`` itself (the input gradient of a
+    depthwise conv at stride 1 is one, with the flipped kernel).
+
+    Each sample's activation is computed once, row by row, into a ring of rows that stays
+    in the cache, and every conv reads it there; with ``stats`` each output's per-channel
+    batch mean and biased variance are summed as it is written (float over a row, float64
+    over rows). Against the activation, a oneDNN conv and :func:`bn_stats` one after the
+    other, three passes over memory fewer.
+
+    Args:
+        rows: (N*H*W, C) float32 contiguous: a channels-last (N, C, H, W) tensor's pixels.
+        shape: (N, H, W).
+        scale: per-channel scale (C,) of the activation's affine map, or None (no activation).
+        shift: per-channel shift (C,) (ignored without ``scale``).
+        convs: ``(weight (C, 1, K, K), stride)`` per conv, K odd, at most 15.
+        stats: whether to return the outputs' statistics.
+
+    Returns:
+        Per conv: (output rows (N*Ho*Wo, C), batch mean (C,) or None, biased variance or None).
+
+    Raises:
+        RuntimeError: when the native kernels are not :func:`available`.
+
+    Example:
+        >>> import torch.nn.functional as F
+        >>> z = torch.randn(2 * 5 * 5, 20)
+        >>> sc, sh, wt = torch.rand(20), torch.randn(20), torch.randn(20, 1, 3, 3)
+        >>> a = F.silu(z * sc + sh).view(2, 5, 5, 20).permute(0, 3, 1, 2)
+        >>> ref = F.conv2d(a, wt, None, 2, 1, 1, 20).permute(0, 2, 3, 1).reshape(-1, 20)
+        >>> if available():
+        ...     [(out, mean, var)] = dw_act(z, (2, 5, 5), sc, sh, [(wt, 2)])
+        ... else:
+        ...     out, mean = ref, ref.mean(0)
+        >>> bool(torch.allclose(out, ref, atol=1e-5))
+        True
+        >>> bool(torch.allclose(mean, ref.mean(0), atol=1e-5))
+        True
+    """
+    lib = _lib_or_raise()
+    t0 = time.perf_counter()
+    n, h, w = shape
+    c = rows.shape[1]
+    cp = (c + 15) // 16 * 16
+    structs = (_DWConv * len(convs))()
+    keep: list[Tensor] = []
+    outs: list[tuple[Tensor, Tensor | None, Tensor | None]] = []
+    for k, (wt, stride) in enumerate(convs):
+        kk = int(wt.shape[-1])
+        taps = rows.new_zeros(kk * kk, cp)
+        taps[:, :c] = wt.detach().reshape(c, kk * kk).t()
+        ho, wo = (h - 1) // stride + 1, (w - 1) // stride + 1
+        out = rows.new_empty(n * ho * wo, c)
+        s = torch.zeros(n, cp, dtype=torch.float64) if stats else None
+        sq = torch.zeros(n, cp, dtype=torch.float64) if stats else None
+        structs[k] = _DWConv(
+            taps.data_ptr(), out.data_ptr(), s.data_ptr() if s is not None else None,
+            sq.data_ptr() if sq is not None else None, kk, stride, ho, wo,
+        )  # fmt: skip
+        keep.append(taps)
+        outs.append((out, s, sq))
+    sc = scale.detach().contiguous() if scale is not None else None
+    sh = shift.detach().contiguous() if shift is not None and sc is not None else None
+    q = max(int(wt.shape[-1]) // 2 for wt, _ in convs)
+    rc = lib.dw_act(rows.data_ptr(), sc.data_ptr() if sc is not None else None,
+                    sh.data_ptr() if sh is not None else None, ctypes.addressof(structs),
+                    len(convs), n, h, w, c, q, _par(rows.numel() * 9))  # fmt: skip
+    _check(rc, "dw_act")
+    result: list[DWOut] = []
+    for out, s, sq in outs:
+        if s is None or sq is None:
+            result.append((out, None, None))
+            continue
+        count = out.shape[0]
+        mean = s.sum(0)[:c] / count
+        var = (sq.sum(0)[:c] / count - mean * mean).clamp_(min=0.0)
+        result.append((out, mean.float(), var.float()))
+    _seconds["bn"] += time.perf_counter() - t0
+    return result
