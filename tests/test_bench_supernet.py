@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from archtools.bench import supernet as sb
 
 
 @pytest.mark.slow
@@ -54,3 +57,12 @@ def test_bench_supernet_bad_steps(tmp_path: Path) -> None:
     assert "--steps" in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_a_crashed_child_is_named_with_its_signal(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A child killed by a signal (a crash in native code) leaves no stderr: the signal."""
+    crash = "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
+    cmd = [sys.executable, "-c", crash]
+    monkeypatch.setattr(sb, "_child_cmd", lambda a: (cmd, dict(os.environ)))
+    with pytest.raises(RuntimeError, match="bench child pruned failed: killed by SIGSEGV"):
+        sb._run_paced([{"kind": "pruned", "warmup": 0, "steps": 1}])

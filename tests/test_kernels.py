@@ -159,6 +159,7 @@ DW_ACT_CASES = [  # (n, channels, h, w, [(kernel, stride)]): channel tails, odd 
     (1, 16, 1, 3, [(7, 1)]), (2, 33, 7, 7, [(1, 1), (5, 2)]), (2, 48, 13, 10, [(5, 1), (7, 1)]),
     (2, 640, 29, 29, [(3, 1), (7, 2)]),  # a 4 MiB+ output (streaming stores), and a small one
     (1, 1600, 40, 40, [(7, 1)]),  # two channel groups per sample
+    (2, 632, 29, 29, [(3, 1)]),  # 4 MiB+, but C % 16 != 0: pixels not aligned, plain stores
 ]  # fmt: skip
 
 

@@ -27,6 +27,7 @@ import json
 import os
 import random
 import resource
+import signal
 import statistics
 import subprocess
 import sys
@@ -300,6 +301,12 @@ def _run_paced(args: list[dict[str, Any]]) -> list[dict[str, Any]]:
         def failed(i: int) -> RuntimeError:
             errs[i].seek(0)
             tail = " ".join(errs[i].read().strip().splitlines()[-3:])
+            try:
+                code = procs[i].wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                code = 0
+            if code < 0 and not tail:  # killed by a signal (a crash in native code)
+                tail = f"killed by {signal.Signals(-code).name}"
             return RuntimeError(f"bench child {args[i]['kind']} failed: {tail}")
 
         def ready(i: int) -> None:

@@ -702,7 +702,7 @@ static void dwconv_row(const float *const *rows, long oh, long Q, long n, long C
             }
             __mmask16 m = (__mmask16)((1u << nc) - 1u);
             __m512 vs = _mm512_loadu_ps(rs), vq = _mm512_loadu_ps(rq);
-            int stream = big && nc == 16 && ((size_t)(orow + cb) & 63) == 0;
+            int stream = big && nc == 16 && C % 16 == 0 && ((size_t)(orow + cb) & 63) == 0;
             for (int b = 0; b < nb; ++b) {
                 if (stream) _mm512_stream_ps(orow + (ow0 + b) * C + cb, acc[b]);
                 else _mm512_mask_storeu_ps(orow + (ow0 + b) * C + cb, m, acc[b]);
