@@ -15,6 +15,9 @@ pytestmark = pytest.mark.skipif(not kernels.available(), reason=kernels.load_err
 
 CASES = [  # (channels, size, kernel, stride): tails of the 32-channel block, strides 1 and 2
     (16, 9, 5, 1), (40, 8, 7, 2), (64, 4, 7, 1), (33, 11, 5, 2), (7, 5, 7, 1), (96, 16, 3, 1),
+    # rows wide enough for the register-blocked strips (stride 1, K 3/5/7), with their edges,
+    # a strip tail and a channel tail
+    (40, 20, 7, 1), (48, 24, 5, 1), (20, 13, 3, 1), (8, 30, 7, 1),
 ]  # fmt: skip
 
 
@@ -71,12 +74,14 @@ def test_switched_off_by_environment() -> None:
     assert out.stdout.strip() == "False"
 
 
-def test_channel_range_in_place() -> None:
+@pytest.mark.parametrize("size", [9, 20])  # 20: the register-blocked strips run too
+def test_channel_range_in_place(size: int) -> None:
     """A channel range of a wider channels-last tensor, and a narrower kernel inside it."""
-    x = torch.randn(2, 40, 9, 9).contiguous(memory_format=torch.channels_last)
-    g = torch.randn(2, 40, 9, 9).contiguous(memory_format=torch.channels_last)
+    x = torch.randn(2, 40, size, size).contiguous(memory_format=torch.channels_last)
+    g = torch.randn(2, 40, size, size).contiguous(memory_format=torch.channels_last)
     full = kernels.dw_weight_grad(g, x, 5, 1, 2)
-    torch.testing.assert_close(kernels.dw_weight_grad(g, x, 5, 1, 2, (8, 29)), full[8:29])
+    part = kernels.dw_weight_grad(g, x, 5, 1, 2, (8, 29))
+    torch.testing.assert_close(part, full[8:29], rtol=1e-4, atol=1e-4)
     centre = kernels.dw_weight_grad(g, x, 3, 1, 1, (0, 8))  # the 3x3 taps of a padded 5x5
     torch.testing.assert_close(centre, full[:8, :, 1:4, 1:4], rtol=1e-4, atol=1e-4)
 

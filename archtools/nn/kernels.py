@@ -61,6 +61,9 @@ _SOURCE = r"""
 #define _POSIX_C_SOURCE 200112L /* posix_memalign under -std=c99 */
 #include <stddef.h>
 #include <stdlib.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 /* Per-thread scratch: each thread's region of a shared block starts at least one 64-byte
    cache line after the previous thread's ends (stride in floats / doubles). Without the gap
@@ -89,14 +92,76 @@ _SOURCE = r"""
         for (int c = 0; c < CB; ++c) a[c0 + c] += t[c];                            \
     }
 
+/* the sums of BLOCK for channels [c0, C) and pixels [ow0, ow1) of one (row, tap) */
+static void wgrad_part(const float *restrict grow, const float *restrict xrow,
+                       float *restrict a, long c0, long C, long L, long ow0, long ow1,
+                       long S, long j, long P)
+{
+    if (ow0 >= ow1) return;
+    BLOCK(32)
+    BLOCK(16)
+    BLOCK(8)
+    for (; c0 < C; ++c0) {
+        float t = 0.0f;
+        for (long ow = ow0; ow < ow1; ++ow)
+            t += grow[(size_t)ow * L + c0] * xrow[(size_t)(ow * S + j - P) * L + c0];
+        a[c0] += t;
+    }
+}
+
+#define WG_STRIP 8 /* output pixels of the register-blocked weight gradient's strips */
+#if defined(__AVX512F__)
+/* stride 1, kernel KK: for one output row and tap row, the pixels [ia, ib) (where every tap
+   is inside the input row), 16 channels at a time: a strip's WG_STRIP gradient vectors and
+   WG_STRIP + KK - 1 input vectors are loaded once, and the KK taps' sums stay in registers
+   (the generic loop reloads both per tap: 7x7 ran at 19 ms on (8, 320, 64, 64)).
+   a: (KK, C) of this tap row. */
+#define WGRAD_S1(KK)                                                                         \
+    static void wgrad_s1_##KK(const float *restrict xrow, const float *restrict grow,       \
+                              float *restrict a, long C, long L, long C16, long ia, long ib) \
+    {                                                                                        \
+        for (long c0 = 0; c0 < C16; c0 += 16) {                                              \
+            __m512 acc[KK];                                                                  \
+            for (int j = 0; j < KK; ++j) acc[j] = _mm512_setzero_ps();                       \
+            for (long ow0 = ia; ow0 < ib; ow0 += WG_STRIP) {                                 \
+                __m512 gv[WG_STRIP], xv[WG_STRIP + KK - 1];                                  \
+                for (int b = 0; b < WG_STRIP; ++b)                                           \
+                    gv[b] = _mm512_loadu_ps(grow + (size_t)(ow0 + b) * L + c0);              \
+                for (int t = 0; t < WG_STRIP + KK - 1; ++t)                                  \
+                    xv[t] = _mm512_loadu_ps(xrow + (size_t)(ow0 - KK / 2 + t) * L + c0);     \
+                for (int j = 0; j < KK; ++j)                                                 \
+                    for (int b = 0; b < WG_STRIP; ++b)                                       \
+                        acc[j] = _mm512_fmadd_ps(gv[b], xv[b + j], acc[j]);                  \
+            }                                                                                \
+            for (int j = 0; j < KK; ++j) {                                                   \
+                float *aj = a + (size_t)j * C + c0;                                          \
+                _mm512_storeu_ps(aj, _mm512_add_ps(_mm512_loadu_ps(aj), acc[j]));            \
+            }                                                                                \
+        }                                                                                    \
+    }
+WGRAD_S1(3)
+WGRAD_S1(5)
+WGRAD_S1(7)
+#endif
+
 /* Depthwise-conv weight gradient, channels-last, rows [r0, r1) of the N*Ho output rows, for
    C channels of pixels L floats apart (L >= C: a channel range of a wider tensor).
-   x: (N, H, W, L); g: (N, Ho, Wo, L); acc: (K*K, C), accumulated into. */
+   x: (N, H, W, L); g: (N, Ho, Wo, L); acc: (K*K, C), accumulated into. At stride 1 with
+   K = 3, 5 or 7 (pad K / 2) the interior pixels of the first C - C % 16 channels go through
+   wgrad_s1_K; the rest (edges, channel tail, other strides) through wgrad_part. */
 void dw_wgrad_rows(const float *restrict x, const float *restrict g, float *restrict acc,
                    long N, long H, long W, long C, long L, long Ho, long Wo,
                    long K, long S, long P, long r0, long r1)
 {
     (void)N;
+    long C16 = 0, ia = 0, ib = 0; /* the register-blocked part: channels [0, C16) x [ia, ib) */
+#if defined(__AVX512F__)
+    if (S == 1 && P == K / 2 && Wo == W && (K == 3 || K == 5 || K == 7) && W - 2 * P >= WG_STRIP) {
+        C16 = C / 16 * 16;
+        ia = P;
+        ib = P + (W - 2 * P) / WG_STRIP * WG_STRIP;
+    }
+#endif
     for (long r = r0; r < r1; ++r) {
         long n = r / Ho, oh = r % Ho;
         const float *grow = g + (size_t)(n * Ho + oh) * Wo * L;
@@ -104,6 +169,11 @@ void dw_wgrad_rows(const float *restrict x, const float *restrict g, float *rest
             long ih = oh * S + i - P;
             if (ih < 0 || ih >= H) continue;
             const float *xrow = x + (size_t)(n * H + ih) * W * L;
+#if defined(__AVX512F__)
+            if (C16 && K == 3) wgrad_s1_3(xrow, grow, acc + (size_t)i * K * C, C, L, C16, ia, ib);
+            if (C16 && K == 5) wgrad_s1_5(xrow, grow, acc + (size_t)i * K * C, C, L, C16, ia, ib);
+            if (C16 && K == 7) wgrad_s1_7(xrow, grow, acc + (size_t)i * K * C, C, L, C16, ia, ib);
+#endif
             for (long j = 0; j < K; ++j) {
                 long lo = P - j, hi = W - 1 + P - j;   /* need lo <= ow*S <= hi */
                 long ow0 = lo <= 0 ? 0 : (lo + S - 1) / S;
@@ -111,16 +181,11 @@ void dw_wgrad_rows(const float *restrict x, const float *restrict g, float *rest
                 if (ow1 > Wo) ow1 = Wo;
                 if (ow0 >= ow1) continue;
                 float *a = acc + (size_t)(i * K + j) * C;
-                long c0 = 0;
-                BLOCK(32)
-                BLOCK(16)
-                BLOCK(8)
-                for (; c0 < C; ++c0) {
-                    float t = 0.0f;
-                    for (long ow = ow0; ow < ow1; ++ow)
-                        t += grow[(size_t)ow * L + c0] * xrow[(size_t)(ow * S + j - P) * L + c0];
-                    a[c0] += t;
+                if (C16) { /* [ia, ib) of channels [0, C16) is done */
+                    wgrad_part(grow, xrow, a, 0, C16, L, ow0, ow1 < ia ? ow1 : ia, S, j, P);
+                    wgrad_part(grow, xrow, a, 0, C16, L, ow0 > ib ? ow0 : ib, ow1, S, j, P);
                 }
+                wgrad_part(grow, xrow, a, C16, C, L, ow0, ow1, S, j, P);
             }
         }
     }
