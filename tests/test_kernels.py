@@ -117,10 +117,11 @@ def test_batch_norm_silu_kernels_match_autograd(rows: int, cols: int) -> None:
 
 
 @pytest.mark.parametrize(("n", "hw"), [(3, 7), (4, 1024)])  # serial; split in threads
-def test_fused_projection_kernels_match_autograd(n: int, hw: int) -> None:
+@pytest.mark.parametrize("q", [8, 12, 20, 6])  # 8-20: register-blocked forward rows; 6: loop
+def test_fused_projection_kernels_match_autograd(n: int, hw: int, q: int) -> None:
     """SE-scaled narrow projection, its backward and the fused BN + SiLU backward."""
     gen = torch.Generator().manual_seed(hw)
-    widths, q = [16, 48, 5, 40], 8  # a candidate narrower than the 16-wide dot blocks
+    widths = [16, 48, 5, 40]  # a candidate narrower than the 16-wide dot blocks
     c, rows = sum(widths), n * hw
     ends = torch.tensor(widths).cumsum(0)
     segs = list(zip([0, *ends[:-1].tolist()], ends.tolist(), strict=True))

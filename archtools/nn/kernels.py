@@ -390,6 +390,41 @@ void silu_pool_rows(const float *restrict z, const float *restrict scale,
 }
 
 /* z2[r, i q + o] (+)= sum over candidate i's columns c of a[r, c] m[n, c] w[o, c] */
+#if defined(__AVX512F__)
+/* one row's projections for q = QQ: each 16-channel vector of the row is loaded once and
+   multiplied into the QQ outputs' sums, kept in registers (a dot product per output
+   reloaded the row QQ times: 10.9 ms on 32768 x 320, q = 8, against 2.6 ms for one
+   activation pass) */
+#define PROJ_FWD_Q(QQ)                                                                       \
+    static void proj_fwd_row_##QQ(const float *restrict buf, const proj_t *p, long C,       \
+                                  float *restrict out, long add)                             \
+    {                                                                                        \
+        long lo = 0;                                                                         \
+        for (long i = 0; i < p->nseg; ++i) {                                                 \
+            long hi = p->ends[i];                                                            \
+            __m512 t[QQ];                                                                    \
+            for (int o = 0; o < QQ; ++o) t[o] = _mm512_setzero_ps();                         \
+            for (long c = lo; c < hi; c += 16) {                                             \
+                __mmask16 k = hi - c >= 16 ? (__mmask16)0xFFFF                               \
+                                           : (__mmask16)((1u << (hi - c)) - 1u);             \
+                __m512 b = _mm512_maskz_loadu_ps(k, buf + c);                                \
+                for (int o = 0; o < QQ; ++o)                                                 \
+                    t[o] = _mm512_fmadd_ps(b, _mm512_maskz_loadu_ps(k, p->w + (size_t)o * C + c), \
+                                           t[o]);                                            \
+            }                                                                                \
+            for (int o = 0; o < QQ; ++o) {                                                   \
+                float acc = _mm512_reduce_add_ps(t[o]);                                      \
+                out[i * QQ + o] = add ? out[i * QQ + o] + acc : acc;                         \
+            }                                                                                \
+            lo = hi;                                                                         \
+        }                                                                                    \
+    }
+PROJ_FWD_Q(8)
+PROJ_FWD_Q(12)
+PROJ_FWD_Q(16)
+PROJ_FWD_Q(20)
+#endif
+
 void proj_fwd_rows(const float *restrict z, const float *restrict scale,
                    const float *restrict shift, const proj_t *p, float *restrict z2,
                    float *restrict buf, long C, long add, long r0, long r1)
@@ -400,6 +435,12 @@ void proj_fwd_rows(const float *restrict z, const float *restrict scale,
         silu_row(zr, scale, shift, buf, NULL, C);
         for (long c = 0; c < C; ++c) buf[c] *= mn[c];
         float *out = z2 + (size_t)r * p->nseg * q;
+#if defined(__AVX512F__)
+        if (q == 8) { proj_fwd_row_8(buf, p, C, out, add); continue; }
+        if (q == 12) { proj_fwd_row_12(buf, p, C, out, add); continue; }
+        if (q == 16) { proj_fwd_row_16(buf, p, C, out, add); continue; }
+        if (q == 20) { proj_fwd_row_20(buf, p, C, out, add); continue; }
+#endif
         long lo = 0;
         for (long i = 0; i < p->nseg; ++i) {
             long hi = p->ends[i];
