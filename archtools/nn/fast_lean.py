@@ -23,7 +23,12 @@ kernel 3 run as kernel 5 with zero-padded weights (their weight gradient is comp
 (:data:`archtools.nn.fast.MERGE_PX`) pads its main depthwise kernels to the largest the
 same way (``LeanSpec.main_groups``).
 
-Two refinements for the large early layers:
+Three refinements for the large early layers:
+
+- on planes of at least :data:`DW_ACT_MIN_PX` pixels the three depthwise convs run in
+  :func:`~archtools.nn.kernels.dw_act`, which applies the BN + SiLU of their input on the
+  fly and sums the batch statistics of their output as it writes it: ``prim`` and ``cheap``
+  are never stored in the forward pass (the backward makes them for the weight gradients);
 
 - narrow projections (at most :data:`FUSED_Q` outputs per candidate) run Squeeze-Excite
   scaling, projection and their backward in native kernels that recompute the activation

@@ -12,7 +12,10 @@ returns False and :mod:`archtools.nn.fast_ops` keeps its pure-torch path (column
 The kernel: for every output row ``(n, oh)`` and every tap ``(i, j)``, it accumulates
 ``g[n, oh, ow, c] * x[n, oh*s + i - p, ow*s + j - p, c]`` over ``ow`` in registers, in
 blocks of 32, 16 and 8 channels (the channel loop is contiguous in channels-last memory and
-vectorises).
+vectorises). At stride 1 with K = 3, 5 or 7 the interior pixels of a row go through a
+register-blocked loop instead: a strip of 8 gradient vectors and the 8 + K - 1 input vectors
+they meet are loaded once and the K taps of a kernel row are summed in registers (on
+(8, 320, 64, 64): 7x7 19.3 -> 12.1 ms, 5x5 11.3 -> 7.5, 3x3 6.2 -> 4.3).
 Rows are split among OpenMP threads: the library is built with ``-fopenmp`` and its
 ``libgomp.so.1`` resolves to the copy torch has loaded, so the kernels run on torch's own
 thread pool (``torch.get_num_threads()``). Per-thread partial sums are added in thread order,
@@ -23,6 +26,11 @@ The same library holds fused batch-norm + SiLU kernels for the lean training pat
 (:mod:`archtools.nn.fast_lean`): :func:`bn_stats` (float64 sums, one pass),
 :func:`silu_affine` (normalise + SiLU, one pass) and :func:`bn_silu_backward` (two passes
 instead of aten's five). Their exponential is a Cephes-style polynomial (~1e-7 relative).
+:func:`dw_act` runs depthwise convs of a BN + SiLU activation without storing it: the
+activation is made row by row in a ring buffer that stays in the cache, the outputs'
+batch statistics are summed as they are written, and large outputs are written with
+streaming stores; at stride 1 it also runs the input gradient of a depthwise conv (the
+forward conv of the gradient with the flipped kernel).
 
 The cache directory is ``$ARCHTOOLS_CACHE_DIR/kernels`` (default ``~/.cache/archtools``);
 the library's file name holds a hash of the source, the compiler command and the CPU's
