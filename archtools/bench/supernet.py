@@ -419,6 +419,7 @@ _CLASS_LABELS = {
     "conv_gemm": "convolutions + matrix products (aten)",
     "native_dw": "native depthwise weight gradient",
     "native_bn": "native batch norm + SiLU",
+    "native_conv": "native depthwise convs of BN + SiLU (dw_act)",
     "elementwise": "batch norm, SiLU, other elementwise + reductions",
     "copies": "copies (cat, copy_, fill, index)",
     "other_ops": "other aten ops",
@@ -444,7 +445,7 @@ def _breakdown_lines(res: dict[str, Any]) -> list[str]:
         out.append(f"| {label} | {nb.get(k, 0.0):.3f} | {fb.get(k, 0.0):.3f} |")
     out.append(f"| **profiled step (wall)** | {nb['wall']:.3f} | {fb['wall']:.3f} |")
     nl, fl = rows["naive"].get("live_peak_mib"), rows["fast"].get("live_peak_mib")
-    kernels = fb["conv_gemm"] + fb.get("native_dw", 0.0)
+    kernels = fb["conv_gemm"] + fb.get("native_dw", 0.0) + fb.get("native_conv", 0.0)
     out += [
         "",
         f"- live-tensor peak: naive {nl:.0f} MiB, fast {fl:.0f} MiB: ratio **{fl / nl:.3f}**",

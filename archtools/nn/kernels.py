@@ -928,7 +928,7 @@ _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
 _error = ""
-_seconds = {"dw": 0.0, "bn": 0.0}
+_seconds = {"dw": 0.0, "bn": 0.0, "conv": 0.0}
 
 
 def _cpu_flags() -> str:
@@ -1018,7 +1018,8 @@ def load_error() -> str:
 def native_seconds() -> dict[str, float]:
     """Wall seconds spent so far in this process in the native kernels, by kind (profiles).
 
-    ``dw``: the depthwise weight gradient; ``bn``: the batch-norm + SiLU kernels.
+    ``dw``: the depthwise weight gradient; ``bn``: the batch-norm + SiLU kernels; ``conv``:
+    the depthwise convs of :func:`dw_act`.
     """
     return dict(_seconds)
 
@@ -1385,5 +1386,5 @@ def dw_act(
         mean = s.sum(0)[:c] / count
         var = (sq.sum(0)[:c] / count - mean * mean).clamp_(min=0.0)
         result.append((out, mean.float(), var.float()))
-    _seconds["bn"] += time.perf_counter() - t0
+    _seconds["conv"] += time.perf_counter() - t0
     return result
