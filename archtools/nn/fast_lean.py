@@ -163,7 +163,8 @@ passes over memory fewer than activation, oneDNN conv and statistics; the Ghost 
 and the main depthwise conv of the primary half read the expansion in one pass). On
 (8, 320, 64, 64) here: 3x3 7.1 against 12.1 ms, 7x7 9.7 against 17.7 ms, the pair 5x5 +
 7x7 14.0 against 26.8 ms. At 4x4 the padding dominates its rows (6.3 against 2.7 ms for a
-(8, 9600, 4, 4) pair) and at 8x8 it is even, hence the threshold."""
+(8, 9600, 4, 4) pair), and at 8x8 a step's layers were no faster (layer 8: 10% slower),
+hence the threshold (``reports/bench-supernet.md``)."""
 
 
 def _conv_act(

@@ -1309,9 +1309,10 @@ def dw_act(
     Outputs larger than a core's cache are written with streaming stores (they leave the
     caches before anything reads them again, and a plain store first reads each line in);
     that is most of the gain: on (8, 320, 64, 64), 3x3 with the activation and statistics,
-    8.5 ms, 12.8 ms with plain stores, against 12.1 ms for activation, oneDNN conv and
-    statistics. With ``scale`` None the convs are of ``rows`` itself (the input gradient of a
-    depthwise conv at stride 1 is one, with the flipped kernel).
+    7.1 ms against 12.1 ms for activation, oneDNN conv and statistics (with plain stores,
+    12.8 against 15.2 ms in another run; ``reports/bench-supernet.md``). With ``scale``
+    None the convs are of ``rows`` itself (the input gradient of a depthwise conv at stride
+    1 is one, with the flipped kernel).
 
     Each sample's activation is computed once, row by row, into a ring of rows that stays
     in the cache, and every conv reads it there; with ``stats`` each output's per-channel
