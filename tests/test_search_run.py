@@ -30,9 +30,12 @@ TINY: dict[str, Any] = {
     "num_threads": 1, "progress": False, "candidates": ["k3_e1_g3", "skip"], "fusions": ["simple"],
 }  # fmt: skip
 # The budget test: the hinge in units of the budget with a large lambda and arch lr (at 32 x 32
-# the paper's absolute-GFLOPs hinge would be ~250 times weaker than at 512 x 512).
+# the paper's absolute-GFLOPs hinge would be ~250 times weaker than at 512 x 512). 150 steps:
+# at 32 x 32, batch 2, layers 10-15 are 1 x 1 and their batch norms see two values, so the
+# float32 summation order of the kernels steers the trajectory; with 100 steps one order ended
+# 5% above the budget, still converging (150 steps: within 0.3%; the previous kernels: 0.8%).
 BUDGET: dict[str, Any] = {
-    **TINY, "steps": 100, "checkpoint_every": 50, "flops_unit": "budget", "lambda_start": 10.0,
+    **TINY, "steps": 150, "checkpoint_every": 50, "flops_unit": "budget", "lambda_start": 10.0,
     "lambda_end": 100.0, "lr_arch_start": 0.05, "lr_arch_end": 0.002, "eps_end": 0.01,
 }  # fmt: skip
 REPRO: dict[str, Any] = {**TINY, "steps": 24, "checkpoint_every": 3}
@@ -69,7 +72,7 @@ def test_polarized_gates_keep_several_candidates(budget_run: Path) -> None:
     spec = load_spec(budget_run / "final_spec.json")
     sizes = [len(lay) for lay in spec.layers]
     assert max(sizes) > 1 and min(sizes) >= 1
-    assert spec.meta["gate"] == "polarized" and spec.meta["step"] == 100
+    assert spec.meta["gate"] == "polarized" and spec.meta["step"] == BUDGET["steps"]
     assert (
         spec.meta["budget_gflops"]
         == json.loads((budget_run / "run.json").read_text())["budget_gflops"]
@@ -80,7 +83,7 @@ def test_analysis_reads_the_run(budget_run: Path) -> None:
     from archtools.analysis.trace import read_trace
 
     trace = read_trace(budget_run)
-    assert trace.weights.shape == (100, 16, 19) and not trace.damage
+    assert trace.weights.shape == (BUDGET["steps"], 16, 19) and not trace.damage
     assert trace.gate == "polarized" and trace.info.height == 32
     assert trace.info.budget_gflops == pytest.approx(
         json.loads((budget_run / "run.json").read_text())["budget_gflops"]
