@@ -209,3 +209,10 @@ def test_dw_act_threads_alike() -> None:
         torch.set_num_threads(before)
     assert torch.equal(o1, o2) and m1 is not None and m2 is not None and v1 is not None
     assert torch.equal(m1, m2) and v2 is not None and torch.equal(v1, v2)
+
+
+@pytest.mark.parametrize("k", [4, 17])
+def test_dw_act_refuses_even_or_too_wide_kernels(k: int) -> None:
+    z, sc, sh = torch.randn(16, 8), torch.rand(8), torch.randn(8)
+    with pytest.raises(ValueError, match="odd and at most 15"):
+        kernels.dw_act(z, (1, 4, 4), sc, sh, [(torch.randn(8, 1, k, k), 1)])

@@ -570,18 +570,16 @@ class LeanExpand(torch.autograd.Function):
         given: list[tuple[Tensor, Tensor]] = []
         if _conv_fused(z1r, h, w):
             m1, i1 = _stats(z1r, groups[0], eps)
-            aff1 = _affine(g1, b1, m1, i1)
-            nrows = z1r.shape[0]
+            c_stats: list[tuple[Tensor, Tensor]] = []  # c1's (mean, invstd), once summed
 
             def c_affine(mean: Tensor | None, var: Tensor | None) -> tuple[Tensor, Tensor]:
-                given.append(_given_stats(mean, var, groups[1], eps, nrows))
-                return _affine(gc, bc, *given[0])
+                c_stats.append(_given_stats(mean, var, groups[1], eps, z1r.shape[0]))
+                return _affine(gc, bc, *c_stats[0])
 
             (c1r, dpr, dcr), st = _conv_act(
-                spec, z1r, aff1, (wc, wdp, wdc), c_affine, (n, h, w), True
+                spec, z1r, _affine(g1, b1, m1, i1), (wc, wdp, wdc), c_affine, (n, h, w), True
             )
-            mc, ic = given[0]
-            count = dpr.shape[0]
+            (mc, ic), count = c_stats[0], dpr.shape[0]
             (mean_p, var_p), (mean_c, var_c) = st[1], st[2]
             given = [_given_stats(mean_p, var_p, groups[2], eps, count),
                      _given_stats(mean_c, var_c, groups[3], eps, count)]  # fmt: skip

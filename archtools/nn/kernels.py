@@ -1333,6 +1333,7 @@ def dw_act(
 
     Raises:
         RuntimeError: when the native kernels are not :func:`available`.
+        ValueError: for an even kernel or one wider than 15, or no conv.
 
     Example:
         >>> import torch.nn.functional as F
@@ -1354,6 +1355,9 @@ def dw_act(
     n, h, w = shape
     c = rows.shape[1]
     cp = (c + 15) // 16 * 16
+    bad = [int(wt.shape[-1]) for wt, _ in convs if int(wt.shape[-1]) % 2 == 0 or wt.shape[-1] > 15]
+    if bad or not convs:
+        raise ValueError(f"dw_act: kernels must be odd and at most 15, got {bad or 'none'}")
     structs = (_DWConv * len(convs))()
     keep: list[Tensor] = []
     outs: list[tuple[Tensor, Tensor | None, Tensor | None]] = []
