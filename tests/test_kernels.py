@@ -216,3 +216,9 @@ def test_dw_act_refuses_even_or_too_wide_kernels(k: int) -> None:
     z, sc, sh = torch.randn(16, 8), torch.rand(8), torch.randn(8)
     with pytest.raises(ValueError, match="odd and at most 15"):
         kernels.dw_act(z, (1, 4, 4), sc, sh, [(torch.randn(8, 1, k, k), 1)])
+
+
+def test_dw_act_refuses_other_strides() -> None:
+    z, sc, sh = torch.randn(36, 8), torch.rand(8), torch.randn(8)
+    with pytest.raises(ValueError, match="strides must be 1 or 2"):
+        kernels.dw_act(z, (1, 6, 6), sc, sh, [(torch.randn(8, 1, 3, 3), 3)])

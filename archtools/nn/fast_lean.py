@@ -137,19 +137,17 @@ def _stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, T
     :func:`~archtools.nn.fast_ops.bn_momentum`).
     """
     if _native(rows):
-        mean, var = kernels.bn_stats(rows)
-        invstd = torch.rsqrt(var + eps)
-    else:
-        _, mean, invstd = _aten.native_batch_norm(rows, None, None, None, None, True, 0.0, eps)
-        var = invstd.pow(-2) - eps
-    _advance_running(parts, mean, var, rows.shape[0])
+        return _given_stats(*kernels.bn_stats(rows), parts, eps, rows.shape[0])
+    _, mean, invstd = _aten.native_batch_norm(rows, None, None, None, None, True, 0.0, eps)
+    _advance_running(parts, mean, invstd.pow(-2) - eps, rows.shape[0])
     return mean, invstd
 
 
 def _given_stats(
     mean: Tensor | None, var: Tensor | None, parts: Sequence[BNPart], eps: float, count: int
 ) -> tuple[Tensor, Tensor]:
-    """:func:`_stats` from a batch mean and biased variance summed elsewhere (:func:`_conv_act`)."""
+    """:func:`_stats` from a batch mean and biased variance of ``count`` rows summed elsewhere
+    (:func:`~archtools.nn.kernels.bn_stats`, :func:`~archtools.nn.kernels.dw_act`)."""
     assert mean is not None and var is not None
     _advance_running(parts, mean, var, count)
     return mean, torch.rsqrt(var + eps)
@@ -160,38 +158,10 @@ DW_ACT_MIN_PX = 256
 run their depthwise convs through :func:`~archtools.nn.kernels.dw_act`: each conv applies
 its input's BN + SiLU on the fly and sums its output's statistics as it writes it (three
 passes over memory fewer than activation, oneDNN conv and statistics; the Ghost cheap conv
-and the main depthwise conv of the primary half read the expansion in one pass). On
-(8, 320, 64, 64) here: 3x3 7.1 against 12.1 ms, 7x7 9.7 against 17.7 ms, the pair 5x5 +
-7x7 14.0 against 26.8 ms. At 4x4 the padding dominates its rows (6.3 against 2.7 ms for a
-(8, 9600, 4, 4) pair), and at 8x8 a step's layers were no faster (layer 8: 10% slower),
-hence the threshold (``reports/bench-supernet.md``)."""
-
-
-def _conv_act(
-    spec: LeanSpec,
-    z1r: Tensor,
-    aff1: tuple[Tensor, Tensor],
-    weights: tuple[Tensor, Tensor, Tensor],
-    c_affine: Callable[[Tensor | None, Tensor | None], tuple[Tensor, Tensor]],
-    shape: tuple[int, int, int],
-    stats: bool,
-) -> tuple[tuple[Tensor, Tensor, Tensor], list[tuple[Tensor | None, Tensor | None]]]:
-    """The chunk's three depthwise convs in :func:`~archtools.nn.kernels.dw_act`.
-
-    ``c1`` (the Ghost cheap conv, weight ``wc``) and ``d_p`` (``wdp``) from the expansion's
-    activation in one pass, then ``d_c`` (``wdc``) from the activation of ``c1``, whose
-    affine map ``c_affine`` gives from ``c1``'s batch statistics (None when ``stats`` is off:
-    recomputation). ``weights``: ``(wc, wdp, wdc)``.
-
-    Returns:
-        ((c1 rows, d_p rows, d_c rows), the (mean, var) of c1, d_p and d_c, or Nones).
-    """
-    wc, wdp, wdc = weights
-    (c1r, mc, vc), (dpr, mdp, vdp) = kernels.dw_act(
-        z1r, shape, *aff1, [(wc, 1), (wdp, spec.stride)], stats
-    )
-    [(dcr, mdc, vdc)] = kernels.dw_act(c1r, shape, *c_affine(mc, vc), [(wdc, spec.stride)], stats)
-    return (c1r, dpr, dcr), [(mc, vc), (mdp, vdp), (mdc, vdc)]
+and the main depthwise conv of the primary half read the expansion in one pass; figures
+in :func:`~archtools.nn.kernels.dw_act`). At 4x4 the padding dominates its rows (6.3 against 2.7 ms
+for a (8, 9600, 4, 4) pair), and at 8x8 a step's layers were no faster (layer 8: 10%
+slower), hence the threshold (``reports/bench-supernet.md``)."""
 
 
 def _affine(gamma: Tensor, beta: Tensor, mean: Tensor, invstd: Tensor) -> tuple[Tensor, Tensor]:
@@ -568,21 +538,17 @@ class LeanExpand(torch.autograd.Function):
         z1r = torch.mm(xr, w1.t())
         groups = spec.groups
         given: list[tuple[Tensor, Tensor]] = []
-        if _conv_fused(z1r, h, w):
+        if _conv_fused(z1r, h, w):  # c1 and d_p from prim in one pass, then d_c from cheap
             m1, i1 = _stats(z1r, groups[0], eps)
-            c_stats: list[tuple[Tensor, Tensor]] = []  # c1's (mean, invstd), once summed
-
-            def c_affine(mean: Tensor | None, var: Tensor | None) -> tuple[Tensor, Tensor]:
-                c_stats.append(_given_stats(mean, var, groups[1], eps, z1r.shape[0]))
-                return _affine(gc, bc, *c_stats[0])
-
-            (c1r, dpr, dcr), st = _conv_act(
-                spec, z1r, _affine(g1, b1, m1, i1), (wc, wdp, wdc), c_affine, (n, h, w), True
+            (c1r, m_c1, v_c1), (dpr, m_dp, v_dp) = kernels.dw_act(
+                z1r, (n, h, w), *_affine(g1, b1, m1, i1), [(wc, 1), (wdp, s)]
             )
-            (mc, ic), count = c_stats[0], dpr.shape[0]
-            (mean_p, var_p), (mean_c, var_c) = st[1], st[2]
-            given = [_given_stats(mean_p, var_p, groups[2], eps, count),
-                     _given_stats(mean_c, var_c, groups[3], eps, count)]  # fmt: skip
+            mc, ic = _given_stats(m_c1, v_c1, groups[1], eps, c1r.shape[0])
+            [(dcr, m_dc, v_dc)] = kernels.dw_act(
+                c1r, (n, h, w), *_affine(gc, bc, mc, ic), [(wdc, s)]
+            )
+            given = [_given_stats(m_dp, v_dp, groups[2], eps, dpr.shape[0]),
+                     _given_stats(m_dc, v_dc, groups[3], eps, dcr.shape[0])]  # fmt: skip
             ho, wo = (h - 1) // s + 1, (w - 1) // s + 1
         else:
             prim, m1, i1 = _bn_act(z1r, g1, b1, groups[0], eps)
@@ -646,12 +612,14 @@ class LeanExpand(torch.autograd.Function):
         g1, b1, wc, gc, bc, wdp, wdc, gdp, bdp, gdc, bdc = params[:11]
         xr = saved[0]
         prim4 = cheap4 = None
-        if spec.recompute and _conv_fused(xr, h, w):  # the convolutions again
+        if spec.recompute and _conv_fused(xr, h, w):  # the convolutions again, as forward
             z1r = torch.mm(xr, w1.t())
-            (c1r, dpr, dcr), _ = _conv_act(
-                spec, z1r, _affine(g1, b1, m1, i1), (wc, wdp, wdc),
-                lambda _m, _v: _affine(gc, bc, mc, ic), (n, h, w), False,
-            )  # fmt: skip
+            (c1r, _, _), (dpr, _, _) = kernels.dw_act(
+                z1r, (n, h, w), *_affine(g1, b1, m1, i1), [(wc, 1), (wdp, s)], False
+            )
+            [(dcr, _, _)] = kernels.dw_act(
+                c1r, (n, h, w), *_affine(gc, bc, mc, ic), [(wdc, s)], False
+            )
         elif spec.recompute:  # the convolutions again, from x and the saved statistics
             z1r = torch.mm(xr, w1.t())
             prim4 = from_rows(_act(z1r, g1, b1, m1, i1), n, h, w)

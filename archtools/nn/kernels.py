@@ -1325,7 +1325,7 @@ def dw_act(
         shape: (N, H, W).
         scale: per-channel scale (C,) of the activation's affine map, or None (no activation).
         shift: per-channel shift (C,) (ignored without ``scale``).
-        convs: ``(weight (C, 1, K, K), stride)`` per conv, K odd, at most 15.
+        convs: ``(weight (C, 1, K, K), stride)`` per conv, K odd, at most 15, stride 1 or 2.
         stats: whether to return the outputs' statistics.
 
     Returns:
@@ -1333,7 +1333,8 @@ def dw_act(
 
     Raises:
         RuntimeError: when the native kernels are not :func:`available`.
-        ValueError: for an even kernel or one wider than 15, or no conv.
+        ValueError: for an even kernel or one wider than 15, a stride other than 1 or 2, or
+            no conv.
 
     Example:
         >>> import torch.nn.functional as F
@@ -1358,6 +1359,9 @@ def dw_act(
     bad = [int(wt.shape[-1]) for wt, _ in convs if int(wt.shape[-1]) % 2 == 0 or wt.shape[-1] > 15]
     if bad or not convs:
         raise ValueError(f"dw_act: kernels must be odd and at most 15, got {bad or 'none'}")
+    if any(stride not in (1, 2) for _, stride in convs):  # the rows' slack is sized for these
+        raise ValueError(f"dw_act: strides must be 1 or 2, got {[st for _, st in convs]}")
+    rows = rows.contiguous()
     structs = (_DWConv * len(convs))()
     keep: list[Tensor] = []
     outs: list[tuple[Tensor, Tensor | None, Tensor | None]] = []
