@@ -11,11 +11,11 @@ cells = [
         "the `linemod` preset (512x512), the FLOPs distribution of a uniformly random "
         "architecture, and uniform samples under a budget. The counts are guaranteed brackets "
         "(`count_lower <= N <= count_upper`); the samples are exactly uniform among the "
-        "architectures that fit (`archtools.space.budget`)."
+        "architectures that fit (`archtools.budget`)."
     ),
     nbf.v4.new_code_cell(
         "from archtools.space import Arch, SearchSpace\n"
-        "from archtools.space.budget import (\n"
+        "from archtools.budget import (\n"
         "    BudgetSampler, count_under_budget, flops_distribution, sample_under_budget)\n"
         "from archtools.flops import arch_cost\n"
         "H, W = 512, 512\n"

@@ -17,7 +17,7 @@ from scipy.stats import chisquare
 from archtools.errors import ArchtoolsError
 from archtools.flops import space_costs
 from archtools.space import CANDIDATE_NAMES, Arch, SearchSpace
-from archtools.space.budget import (
+from archtools.budget import (
     BudgetSampler,
     budget_binding,
     budget_report_section,
@@ -25,8 +25,8 @@ from archtools.space.budget import (
     flops_distribution,
     sample_under_budget,
 )
-from archtools.space.certified_conv import direct_chain, tilted_fft_chain
-from archtools.space.subset_sums import space_sums, subset_masks, subset_sums
+from archtools.budget._certified import direct_chain, tilted_fft_chain
+from archtools.budget.sums import space_sums, subset_masks, subset_sums
 
 H = W = 64  # tiny input: the cost table is cheap; FLOPs still span two decades
 

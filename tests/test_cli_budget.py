@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from archtools.cli.main import app, main
 from archtools.flops import arch_cost
-from archtools.space.budget import count_under_budget
+from archtools.budget import count_under_budget
 from archtools.spec import parse_spec
 
 RUNNER = CliRunner()

@@ -15,7 +15,7 @@ from archtools.data.models import write_ply_vertices
 from archtools.data.synthetic import SyntheticDataset
 from archtools.errors import ArchtoolsError
 from archtools.pose.evaluate import evaluate_keypoints
-from archtools.pose.geometry import project
+from archtools.geometry import project
 
 SYN = SyntheticDataset(4, 96, 128, seed=6)
 SCENE = Path("test/000001")

@@ -7,7 +7,7 @@ import pytest
 
 from archtools.data.heatmaps import gaussian_heatmaps, heatmap_weights
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import heatmap_stride
+from archtools.geometry import heatmap_stride
 from archtools.space import propagate
 
 

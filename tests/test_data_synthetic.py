@@ -19,7 +19,7 @@ from archtools.data.synthetic import (
     write_descriptor,
 )
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import project, rotation_angle
+from archtools.geometry import project, rotation_angle
 from archtools.space import propagate
 
 H, W = 64, 80

@@ -29,7 +29,7 @@ def test_demo_writes_space_report_and_tables(tmp_path: Path) -> None:
     assert str(SearchSpace.full().size()) in res.stdout
     report = (tmp_path / "reports" / "fpgnas-v1.md").read_text()
     assert "## Preset `linemod`" in report and "## Preset `speedplus`" in report
-    from archtools.space.budget import count_under_budget
+    from archtools.budget import count_under_budget
 
     five = count_under_budget(SearchSpace.full(), 5e9, 512, 512)  # the budget section
     assert f"{float(five.count_lower):.6e}" in report

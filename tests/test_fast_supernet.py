@@ -1,4 +1,4 @@
-"""The fast supernet layer (archtools.nn.fast): same function, gradients and state as the naive one.
+"""The fast supernet layer (archtools.nn.fused.layer): same function, gradients and state as the naive one.
 
 The naive reference is :class:`archtools.nn.MixedLayer` / ``Network(None, K)`` (every
 candidate run on its own and summed). Each test builds a naive module, a fast one sharing or
@@ -18,10 +18,10 @@ from torch import Tensor, nn
 from archtools.errors import ArchtoolsError
 from archtools.flops import expected_flops, space_costs
 from archtools.nn import MixedLayer, Network
-from archtools.nn.fast import FastMixedLayer, to_fast, to_naive
-from archtools.nn.fast_ops import depthwise_conv, seg_linear
-from archtools.nn.fast_prune import CandidatePruner
-from archtools.search.gates import GATES, get_gate
+from archtools.nn.fused.layer import FastMixedLayer, to_fast, to_naive
+from archtools.nn.fused.ops import depthwise_conv, seg_linear
+from archtools.search.prune import CandidatePruner
+from archtools.nn.gates import GATES, get_gate
 from archtools.space import CANDIDATE_NAMES, LAYERS, NUM_LAYERS, get_candidate
 
 RESTRICTED = ["k3_e1_g3", "k5_e3_g5", "k7_e6_g3", "skip"]
@@ -196,7 +196,8 @@ def test_lean_recompute_equals_naive_and_keeps_less() -> None:
 
 def test_lean_fused_projection_equals_aten_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """float32: SE + projection in the native kernels against the same step through aten."""
-    from archtools.nn import fast_lean, kernels
+    from archtools.nn.fused import kernels
+    from archtools.nn.fused import lean as fast_lean
 
     if not kernels.available():
         pytest.skip(f"native kernels not available: {kernels.load_error()}")
@@ -220,7 +221,8 @@ def test_lean_native_depthwise_equals_onednn_path(
     """float32 on a 16x16 plane: the depthwise convs in ``kernels.dw_act`` (the activation
     applied on the fly, statistics summed as written, the stride-1 input gradient) against
     the same step through oneDNN convs, and against naive."""
-    from archtools.nn import fast_lean, kernels
+    from archtools.nn.fused import kernels
+    from archtools.nn.fused import lean as fast_lean
 
     if not kernels.available():
         pytest.skip(f"native kernels not available: {kernels.load_error()}")

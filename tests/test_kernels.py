@@ -8,8 +8,8 @@ import sys
 import pytest
 import torch
 
-from archtools.nn import kernels
-from archtools.nn.fast_ops import depthwise_conv
+from archtools.nn.fused import kernels
+from archtools.nn.fused.ops import depthwise_conv
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason=kernels.load_error())
 
@@ -67,7 +67,7 @@ def test_depthwise_conv_uses_it_and_matches_autograd() -> None:
 
 
 def test_switched_off_by_environment() -> None:
-    code = "from archtools.nn import kernels; print(kernels.available())"
+    code = "from archtools.nn.fused import kernels; print(kernels.available())"
     env = {"ARCHTOOLS_NATIVE": "0", "PATH": "/usr/bin:/bin"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import (
+from archtools.geometry import (
     Crop,
     axis_angle_rotation,
     heatmap_grid,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import axis_angle_rotation, rotation_angle, rotation_to_quat
+from archtools.geometry import axis_angle_rotation, rotation_angle, rotation_to_quat
 from archtools.pose.metrics import (
     SPEED_ORIENTATION_THRESHOLD_DEG,
     SPEED_POSITION_THRESHOLD,
@@ -107,7 +107,7 @@ def test_speed_score_bad_input() -> None:
 
 
 def test_reprojection_error() -> None:
-    from archtools.pose.geometry import project
+    from archtools.geometry import project
 
     uv = project(PTS, R0, T0, K)
     assert reprojection_error(R0, T0, PTS, uv, K) == pytest.approx(0.0, abs=1e-9)

@@ -7,7 +7,7 @@ import pytest
 
 from archtools.data.synthetic import SyntheticDataset
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import axis_angle_rotation, project, rotation_angle
+from archtools.geometry import axis_angle_rotation, project, rotation_angle
 from archtools.pose.metrics import add
 from archtools.pose.pnp import solve
 

@@ -23,7 +23,7 @@ from archtools.search.config import (
 )
 from archtools.search.data import BatchOrder
 from archtools.search.discretize import discretize, supernet_spec
-from archtools.search.gates import GATES, get_gate
+from archtools.nn.gates import GATES, get_gate
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
 from archtools.search.schedules import Schedule
 from archtools.search.trace import CsvAppender, truncate_csv

@@ -6,7 +6,7 @@ sums cached, as every later count finds them); (3) the straightforward way:
 bin every layer at 1 MFLOP and convolve float64 histograms with ``np.convolve``, read the same
 floor-binning bracket; it is timed at 1 and 0.25 MFLOP, and its time to reach ``rel_width`` is
 extrapolated from its ``O(1 / bin**2)`` cost (stated as an extrapolation); (4) uniform samples
-per second under the first budget (:class:`~archtools.space.budget.BudgetSampler`); (5) peak
+per second under the first budget (:class:`~archtools.budget.BudgetSampler`); (5) peak
 memory (tracemalloc peak of a cold count, and the process's max RSS). Figures go to
 ``reports/bench-budget.md``.
 
@@ -33,9 +33,9 @@ import numpy as np
 
 from archtools.bench.flops import machine_line
 from archtools.io import atomic_write_text
-from archtools.space.budget import BudgetSampler, count_under_budget
+from archtools.budget import BudgetSampler, count_under_budget
 from archtools.space.macro import get_preset
-from archtools.space.subset_sums import _space_sums, space_sums
+from archtools.budget.sums import _space_sums, space_sums
 
 
 def _median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:

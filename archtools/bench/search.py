@@ -9,7 +9,7 @@ train_step`: one step), after warm-up steps, on the synthetic data.
 
 Configurations (batch 8, every candidate on every layer and all four fusions in the supernet):
 the supernet at 64 x 64 and 128 x 128, and at each size two discrete networks drawn uniformly
-(``archtools.space.budget_sampler``) among those whose FLOPs are within 1 % below the
+(``archtools.budget.sampler``) among those whose FLOPs are within 1 % below the
 supernet's *expected* FLOPs: at the start of a search (every gate g(1) = 0.909, the fusion
 uniform) and at its end (the default budget, 40 % of the supernet). Figures go to
 ``reports/bench-search.md``.
@@ -58,7 +58,7 @@ def expected_targets(size: int) -> dict[str, float]:
 def pick_arch(size: int, target: float, seed: int = 0) -> Any:
     """A discrete architecture drawn uniformly among those with FLOPs in [0.99, 1] x target."""
     from archtools.space import Arch
-    from archtools.space.budget_sampler import sample_under_budget
+    from archtools.budget.sampler import sample_under_budget
 
     masks, fusions = sample_under_budget(
         None, target, 1, size, size, rng=seed, min_flops=0.99 * target

@@ -11,7 +11,7 @@ timed ones):
   into classes (:data:`OP_CLASSES`): convolutions and matrix products (the arithmetic),
   batch-norm / SiLU / elementwise passes, copies, and the rest of the step's wall time
   (Python, autograd bookkeeping, and native kernels called outside aten, such as
-  :mod:`archtools.nn.kernels`, timed separately by kind as ``native_<kind>``).
+  :mod:`archtools.nn.fused.kernels`, timed separately by kind as ``native_<kind>``).
 
 Example:
     >>> import torch

@@ -11,7 +11,7 @@ just after building model and data (net: activations, gradients, workspace); on 
 fast child are compared (``same_result``: every tensor within 1e-3 relative L2 error).
 
 After pruning: the fast network with every layer pruned to the same 3 seeded survivors (by a
-:class:`~archtools.nn.fast_prune.CandidatePruner`) against a network that holds only those
+:class:`~archtools.search.prune.CandidatePruner`) against a network that holds only those
 survivors (fast, and naive), same inputs.
 
 Example:
@@ -65,8 +65,8 @@ def survivors(per_layer: int = 3, seed: int = 0) -> list[list[str]]:
 
 
 def _build(kind: str, keep: list[list[str]], checkpoint: str, split_mb: Any = "default") -> Any:
-    from archtools.nn.fast import DEFAULT_SPLIT_MB, to_fast
-    from archtools.nn.fast_prune import CandidatePruner
+    from archtools.nn.fused.layer import DEFAULT_SPLIT_MB, to_fast
+    from archtools.search.prune import CandidatePruner
     from archtools.nn.network import Network
 
     names = keep if kind.startswith("survivors") else None
@@ -93,7 +93,7 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
     import torch
     import torch.nn.functional as F
 
-    from archtools.nn.fast_ops import retain_freed_memory
+    from archtools.nn.fused.ops import retain_freed_memory
     from archtools.space.shapes import propagate
 
     kind, device = args["kind"], args["device"]
@@ -166,7 +166,7 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
     extra: dict[str, Any] = {}
     if args.get("profile") and not cuda:  # untimed steps: live-tensor peak, op classes
         from archtools.bench.stepprofile import live_peak_bytes, op_breakdown
-        from archtools.nn.kernels import native_seconds
+        from archtools.nn.fused.kernels import native_seconds
 
         extra["live_peak_mib"] = live_peak_bytes(step) / 2**20
         extra["breakdown"] = op_breakdown(step, native_seconds)

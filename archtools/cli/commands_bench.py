@@ -135,7 +135,7 @@ def bench_supernet(
     """Naive vs fast supernet training step: time, peak memory, same result; after pruning."""
     from archtools.bench.supernet import run_supernet_bench, write_supernet_report
     from archtools.errors import ArchtoolsError
-    from archtools.nn.fast import CHECKPOINT_MODES
+    from archtools.nn.fused.layer import CHECKPOINT_MODES
     from archtools.space.macro import parse_resolution
 
     if checkpoint not in CHECKPOINT_MODES:

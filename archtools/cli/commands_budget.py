@@ -1,7 +1,7 @@
 """``archtools space count`` and ``archtools space histogram``: FLOPs budgets over the space.
 
 Attached to the ``space`` group of :mod:`archtools.cli.commands_space`. Thin commands over
-:mod:`archtools.space.budget`; also the adapter :func:`sample_specs_under_budget` that
+:mod:`archtools.budget`; also the adapter :func:`sample_specs_under_budget` that
 ``archtools sample --budget-gflops`` calls.
 
 Example:
@@ -31,7 +31,7 @@ from archtools.errors import ArchtoolsError
 from archtools.flops.conventions import GFLOP
 
 if TYPE_CHECKING:
-    from archtools.space.budget import FlopsDistribution
+    from archtools.budget import FlopsDistribution
     from archtools.spec import ArchSpec
 
 def to_flops(value: float, where: str) -> int:
@@ -61,7 +61,7 @@ def sample_specs_under_budget(
     the first architecture the budget sampler accepts from ``numpy.random.default_rng([seed, i])``.
     """
     from archtools.space import Arch
-    from archtools.space.budget import BudgetSampler
+    from archtools.budget import BudgetSampler
     from archtools.spec import SAMPLE_NAME_FORMAT, ArchSpec
 
     if n < 0 or seed < 0:
@@ -98,7 +98,7 @@ def count_output(
     rel_width: float,
 ) -> Output:
     """The ``archtools space count`` output."""
-    from archtools.space.budget import count_under_budget
+    from archtools.budget import count_under_budget
 
     budget = to_flops(budget_gflops, "--budget-gflops")
     low = None if min_gflops is None else to_flops(min_gflops, "--min-gflops")
@@ -195,7 +195,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Plot log10(number of architectures) against GFLOPs, with budget lines."""
         from archtools.io import atomic_write_bytes
-        from archtools.space.budget import flops_distribution
+        from archtools.budget import flops_distribution
 
         if bins < 1:
             raise ArchtoolsError(f"must be >= 1, got {bins}", where="--bins")

@@ -61,7 +61,7 @@ def register(app: typer.Typer) -> None:
                     raise ArchtoolsFailure(
                         f"analytic table disagrees with fvcore at {name}: {rep.mismatches[0]}"
                     )
-        from archtools.space.budget import budget_report_section
+        from archtools.budget import budget_report_section
 
         p = get_preset("linemod")
         extra = [budget_report_section(p.height, p.width)]

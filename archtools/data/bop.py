@@ -14,7 +14,7 @@ One sample per annotated object instance. The image is cropped around the object
 to ``height x width``: the box is ``bbox_obj`` from ``scene_gt_info.json`` when there is one
 (BOP's box of the whole projected object), else the box of the model's vertices projected with
 the true pose; it is centred there, enlarged by ``crop_scale`` and given the network input's
-aspect ratio (:meth:`archtools.pose.geometry.Crop.around`). Both use the true pose, the usual
+aspect ratio (:meth:`archtools.geometry.Crop.around`). Both use the true pose, the usual
 protocol when a detector is not part of what is measured. ``crop=False`` resizes the whole image.
 
 An object is symmetric when ``models_info.json`` lists ``symmetries_discrete`` or
@@ -47,7 +47,7 @@ from archtools.data.models import (
 )
 from archtools.data.sample import Sample, SampleSequence, crop_around_points
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import Crop, inside_image, project
+from archtools.geometry import Crop, inside_image, project
 from archtools.space.macro import check_resolution
 
 BOP_FILES = {

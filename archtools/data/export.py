@@ -37,7 +37,7 @@ from archtools.data.speedplus import CAMERA_NAME, KEYPOINTS_NAME, SPEED_KEYS
 from archtools.data.synthetic import SyntheticDataset, make_object
 from archtools.errors import ArchtoolsError
 from archtools.io import atomic_write_text
-from archtools.pose.geometry import project, rotation_to_quat
+from archtools.geometry import project, rotation_to_quat
 
 MM = 1000.0
 """BOP stores millimetres; the synthetic data set is in metres."""

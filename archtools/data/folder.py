@@ -14,7 +14,7 @@ Format of ``DIR/keypoints.json`` (the name can be changed)::
 centres at integers: the top-left pixel's centre is ``[0, 0]``); ``file`` is relative to the
 folder; ``visibility`` (optional, default all 1) marks keypoints that are annotated (0 = absent:
 its heatmap target is all zero). With ``height`` and ``width`` every image is resized to that
-size (keypoints follow, the :class:`~archtools.pose.geometry.Crop` is kept in the sample).
+size (keypoints follow, the :class:`~archtools.geometry.Crop` is kept in the sample).
 Errors name the file and the JSON path, e.g. ``keypoints.json: $.images[3].keypoints: expected
 an array of shape Nx2, got 9``.
 
@@ -45,7 +45,7 @@ import numpy as np
 from archtools.data.jsonutil import JsonNode, load_json, read_image_rgb
 from archtools.data.sample import Sample, SampleSequence
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import Crop, inside_image
+from archtools.geometry import Crop, inside_image
 from archtools.space.macro import check_resolution
 
 ANNOTATION_NAME = "keypoints.json"

@@ -2,7 +2,7 @@
 
 Keypoint ``(x, y)`` of a ``height x width`` input lands at heatmap coordinates
 ``(u, v) = (x / S, y / S)`` of a ``propagate(height, width).head_hw`` grid (cell ``(r, c)`` sits
-at input pixel ``(S c, S r)``; :class:`archtools.pose.geometry.HeatmapGrid` is the one place
+at input pixel ``(S c, S r)``; :class:`archtools.geometry.HeatmapGrid` is the one place
 that says so, and :mod:`archtools.pose.decode` inverts it). The target is
 ``exp(-((c - u)^2 + (r - v)^2) / (2 sigma^2))``: peak 1 at the keypoint, ``sigma`` in heatmap
 cells. A keypoint that is not visible gets an all-zero map (``weights`` says which are real).
@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import heatmap_grid
+from archtools.geometry import heatmap_grid
 
 DEFAULT_SIGMA = 1.5
 """Default Gaussian standard deviation, in heatmap cells (6 input pixels at stride 4)."""

@@ -1,10 +1,10 @@
 """The one sample type that every data layout returns, its sequence base, and normalisation.
 
 A :class:`Sample` is a network input image (``H x W x 3`` uint8, RGB) with its K keypoints in
-that image's pixel coordinates (pixel centres at integers, see :mod:`archtools.pose.geometry`).
+that image's pixel coordinates (pixel centres at integers, see :mod:`archtools.geometry`).
 Samples with a pose also carry what 6DoF evaluation needs: the pose ``(R, t)``, the camera of
 the *original* image (``camera_matrix``, ``dist_coeffs``), the :class:`~archtools.data.models.
-ObjectModel` and the :class:`~archtools.pose.geometry.Crop` that maps the input image back to the
+ObjectModel` and the :class:`~archtools.geometry.Crop` that maps the input image back to the
 original one (``None`` when the input is the original image). Every data set derives from
 :class:`SampleSequence`, which gives it indexing (negative indices, slices, ``IndexError``) and
 iteration from two methods: ``__len__`` and ``_sample(i)`` for ``0 <= i < len``.
@@ -35,7 +35,7 @@ from typing import SupportsIndex, overload
 import numpy as np
 
 from archtools.data.models import ObjectModel
-from archtools.pose.geometry import Crop
+from archtools.geometry import Crop
 
 IMAGE_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 """Per-channel RGB mean of :func:`normalize_image` (the ImageNet statistics)."""
@@ -134,7 +134,7 @@ class SampleSequence(Sequence[Sample]):
 
 
 def crop_around_points(xy: np.ndarray, out_height: int, out_width: int, scale: float) -> Crop:
-    """The :meth:`~archtools.pose.geometry.Crop.around` crop of the box of ``(N, 2)`` points."""
+    """The :meth:`~archtools.geometry.Crop.around` crop of the box of ``(N, 2)`` points."""
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     return Crop.around((lo[0], lo[1], hi[0], hi[1]), out_height, out_width, scale)
 

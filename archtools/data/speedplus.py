@@ -13,7 +13,7 @@ Layout read::
 ``ROOT/synthetic/validation.json``; ``"lightbox/test"`` finds ``ROOT/lightbox/test.json``. The
 images are in ``images/`` beside that JSON. The pose maps the Tango body frame to the camera:
 ``p_cam = R(q) p + r`` with ``R = quat_to_rotation(q)`` (scalar-first Hamilton; see
-:mod:`archtools.pose.geometry`), ``r`` in metres.
+:mod:`archtools.geometry`), ``r`` in metres.
 
 SPEED+ does not ship the spacecraft's 3D keypoints (the baseline's 11 Tango keypoints are a
 separate file); pass them as ``keypoints_3d`` (``(K, 3)`` metres, body frame) or put them in
@@ -39,7 +39,7 @@ from archtools.data.jsonutil import load_json, read_image_rgb
 from archtools.data.models import ObjectModel, model_diameter
 from archtools.data.sample import Sample, SampleSequence, crop_around_points
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import Crop, inside_image, project, quat_to_rotation
+from archtools.geometry import Crop, inside_image, project, quat_to_rotation
 from archtools.space.macro import check_resolution
 
 CAMERA_NAME = "camera.json"

@@ -41,11 +41,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from archtools.errors import ArchtoolsError
-from archtools.nn.fast import CHECKPOINT_MODES, DEFAULT_CHECKPOINT, CheckpointMode, to_fast
-from archtools.nn.fast_prune import apply_live
+from archtools.nn.fused.layer import CHECKPOINT_MODES, DEFAULT_CHECKPOINT, CheckpointMode, to_fast
+from archtools.nn.fused.layer import apply_live
 from archtools.nn.fusion import FusionChoice
 from archtools.nn.network import Network
-from archtools.search.gates import Gate, get_gate
+from archtools.nn.gates import Gate, get_gate
 from archtools.space.arch import names_from_mask
 from archtools.space.candidates import FUSION_NAMES, NUM_CANDIDATES, NUM_FUSIONS
 from archtools.space.macro import NUM_LAYERS
@@ -82,10 +82,10 @@ class Supernet(nn.Module):
         gate: ``polarized`` (default), ``softmax`` or ``sigmoid`` (or a :class:`Gate`).
         fusions: fusion names held (default all four; not with a SearchSpace).
         alpha_init: initial value of every architecture parameter.
-        impl: ``fast`` (default: :mod:`archtools.nn.fast`, the same function fused) or
+        impl: ``fast`` (default: :mod:`archtools.nn.fused.layer`, the same function fused) or
             ``naive`` (every candidate run on its own).
         activations: what the fast layers keep for the backward pass (``lean``, the
-            default, ``all``, ``auto`` or ``none``: :mod:`archtools.nn.fast`).
+            default, ``all``, ``auto`` or ``none``: :mod:`archtools.nn.fused.layer`).
 
     Attributes:
         space: the (restricted) search space held.
@@ -130,7 +130,7 @@ class Supernet(nn.Module):
         if impl not in IMPLS:
             raise ArchtoolsError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
         self.impl = impl
-        if impl == "fast":  # same parameters and state_dict; fused forward (archtools.nn.fast)
+        if impl == "fast":  # same parameters and state_dict; fused forward (archtools.nn.fused.layer)
             if activations not in CHECKPOINT_MODES:
                 modes = ", ".join(CHECKPOINT_MODES)
                 raise ArchtoolsError(f"activations must be one of {modes}, got {activations!r}")

@@ -1,6 +1,6 @@
 """6DoF pose from keypoint heatmaps: decoding, PnP, metrics, geometry (torch-free).
 
-:mod:`~archtools.pose.geometry` holds the conventions (quaternions scalar-first, pixel centres at
+:mod:`~archtools.geometry` holds the conventions (quaternions scalar-first, pixel centres at
 integers, crops, the heatmap grid); :mod:`~archtools.pose.decode` turns heatmaps into keypoints;
 :mod:`~archtools.pose.pnp` solves the pose; :mod:`~archtools.pose.metrics` scores it (ADD,
 ADD-S, SPEED+). :mod:`archtools.pose.evaluate` runs all of it over a data set (import it by
@@ -16,7 +16,7 @@ Example:
 """
 
 from archtools.pose.decode import argmax_keypoints, heatmaps_to_keypoints, soft_argmax
-from archtools.pose.geometry import (
+from archtools.geometry import (
     Crop,
     HeatmapGrid,
     axis_angle_rotation,

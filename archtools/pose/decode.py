@@ -2,9 +2,9 @@
 
 Heatmaps ``(K, h, w)`` or ``(N, K, h, w)`` (numpy arrays, or anything ``np.asarray`` takes, e.g.
 a CPU torch tensor) decode to heatmap coordinates ``(u, v)`` (u = column, v = row), then to
-input-image pixels through :class:`~archtools.pose.geometry.HeatmapGrid` (cell ``(r, c)`` is
+input-image pixels through :class:`~archtools.geometry.HeatmapGrid` (cell ``(r, c)`` is
 input pixel ``(S c, S r)``, the convention :mod:`archtools.data.heatmaps` draws targets with),
-then, given a :class:`~archtools.pose.geometry.Crop`, to original-image pixels.
+then, given a :class:`~archtools.geometry.Crop`, to original-image pixels.
 
 What the network outputs (``kind``): ``"heatmap"``, Gaussian-like maps (MSE training against
 :func:`archtools.data.heatmaps.gaussian_heatmaps`), or ``"logits"``, whose spatial softmax is the
@@ -41,7 +41,7 @@ from typing import Literal
 import numpy as np
 
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import Crop, heatmap_grid
+from archtools.geometry import Crop, heatmap_grid
 
 Refine = Literal["quadratic", "quarter", "none"]
 Method = Literal["argmax", "soft_argmax"]

@@ -9,7 +9,7 @@ camera (and distortion). A sample whose PnP fails counts as incorrect and is cou
 ``failures``; its SPEED+ errors are left out of the SPEED+ means (which say over how many).
 
 (Import it as ``archtools.pose.evaluate``: it sits above :mod:`archtools.data`, which itself uses
-:mod:`archtools.pose.geometry`, so ``archtools.pose`` does not import it.)
+:mod:`archtools.geometry`, so ``archtools.pose`` does not import it.)
 
 Example:
     >>> from archtools.data.synthetic import SyntheticDataset
@@ -31,7 +31,7 @@ import numpy as np
 from archtools.data.sample import Sample, batch_images
 from archtools.errors import ArchtoolsError
 from archtools.pose.decode import Kind, Method, heatmaps_to_keypoints
-from archtools.pose.geometry import rotation_to_quat
+from archtools.geometry import rotation_to_quat
 from archtools.pose.metrics import (
     ADD_THRESHOLD,
     add_or_add_s,

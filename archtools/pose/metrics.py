@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from archtools.errors import ArchtoolsError
-from archtools.pose.geometry import project, transform
+from archtools.geometry import project, transform
 
 ADD_THRESHOLD = 0.1
 """A pose is correct when its ADD(-S) is below this fraction of the object diameter."""

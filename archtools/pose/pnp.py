@@ -2,7 +2,7 @@
 
 Example:
     >>> import numpy as np
-    >>> from archtools.pose.geometry import axis_angle_rotation, project
+    >>> from archtools.geometry import axis_angle_rotation, project
     >>> pts = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
     >>> K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     >>> R0, t0 = axis_angle_rotation([1, 2, 3], 0.7), np.array([0.1, -0.2, 8.0])

@@ -4,9 +4,9 @@ Names are loaded on first use (PEP 562), so that ``archtools.nn.supernet`` can i
 functions without pulling in the trainer.
 
 Example:
-    >>> from archtools.search import get_gate, Schedule
-    >>> get_gate("softmax").selection, Schedule(0.1, 1.0).at(2, 2)
-    ('argmax', 1.0)
+    >>> from archtools.search import Schedule
+    >>> Schedule(0.1, 1.0).at(2, 2)
+    1.0
 """
 
 from __future__ import annotations
@@ -15,10 +15,6 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "Gate": "gates",
-    "GATES": "gates",
-    "get_gate": "gates",
-    "gate_name": "gates",
     "Schedule": "schedules",
     "SearchSchedules": "schedules",
     "FlopsTerm": "objective",

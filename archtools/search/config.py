@@ -37,8 +37,8 @@ from archtools.data.heatmaps import DEFAULT_SIGMA
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
 from archtools.io import atomic_write_text
-from archtools.nn.fast_prune import DEFAULT_PRUNE_PATIENCE, DEFAULT_PRUNE_THRESHOLD
-from archtools.search.gates import GATES, gate_name
+from archtools.search.prune import DEFAULT_PRUNE_PATIENCE, DEFAULT_PRUNE_THRESHOLD
+from archtools.nn.gates import GATES, gate_name
 from archtools.search.schedules import ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
 from archtools.space.searchspace import SearchSpace
@@ -165,7 +165,7 @@ class SearchConfig(RunConfig):
     threshold: float = Field(0.5, gt=0, lt=1, description="discretisation threshold")
     sync_check_every: int = Field(25, ge=1, description="DDP: compare alphas across ranks")
     impl: Literal["fast", "naive"] = Field(
-        "fast", description="supernet layers: fast (fused, archtools.nn.fast) or naive"
+        "fast", description="supernet layers: fast (fused, archtools.nn.fused.layer) or naive"
     )
     activations: Literal["lean", "all", "auto", "none"] = Field(
         "lean",

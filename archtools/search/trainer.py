@@ -9,7 +9,7 @@ Each global step ``s``:
 
 Both with gradient clipping at norm 1.0 and, on CUDA, AMP with dynamic loss scaling. After
 the architecture update, with ``prune`` on (the default), a
-:class:`~archtools.nn.fast_prune.CandidatePruner` counts the candidates whose weight is below
+:class:`~archtools.search.prune.CandidatePruner` counts the candidates whose weight is below
 ``prune_threshold``; one closed for ``prune_patience`` consecutive steps is pruned for good: its
 weight is 0 from then on (in the layer's sum, the expected-FLOPs term and the trace's ``weight``
 column, which SPEC section 8 defines as what the layer multiplies the output by; its ``alpha``
@@ -52,8 +52,8 @@ from tqdm import tqdm
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
 from archtools.flops import GFLOP, arch_cost, space_costs
 from archtools.io import atomic_write_text
-from archtools.nn.fast import FastMixedLayer
-from archtools.nn.fast_prune import CandidatePruner
+from archtools.nn.fused.layer import FastMixedLayer
+from archtools.search.prune import CandidatePruner
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import (
     SEARCH_FORMAT,

@@ -18,13 +18,13 @@ candidates are taken in chunks of equal depthwise kernel K (at most 6 per layer:
 On small inputs (at most :data:`MERGE_PX` pixels, lean training steps) the three chunks of a
 layer run as one, the depthwise kernels 3 and 5 zero-padded to 7.
 
-The depthwise weight gradient on CPU goes through :func:`~archtools.nn.fast_ops.depthwise_conv`
-(a native C kernel, :mod:`archtools.nn.kernels`, for K > 3; oneDNN's depthwise kernel for
+The depthwise weight gradient on CPU goes through :func:`~archtools.nn.fused.ops.depthwise_conv`
+(a native C kernel, :mod:`archtools.nn.fused.kernels`, for K > 3; oneDNN's depthwise kernel for
 K = 3). What a training step keeps for its backward pass is set by ``checkpoint``:
 
 - ``"lean"`` (the default; CPU training steps): each chunk is one
-  :class:`~archtools.nn.fast_lean.LeanExpand` (expansion, depthwise convs, Squeeze-Excite,
-  projection 1x1) and one :class:`~archtools.nn.fast_lean.LeanTail` (the projection's BN,
+  :class:`~archtools.nn.fused.lean.LeanExpand` (expansion, depthwise convs, Squeeze-Excite,
+  projection 1x1) and one :class:`~archtools.nn.fused.lean.LeanTail` (the projection's BN,
   cheap conv and BN, the weighted sum), each with a hand-written backward that keeps only
   the raw outputs of its convolutions and recomputes each BN (+ SiLU) from them (no copy of
   the expansion is made). A chunk whose expanded tensor exceeds ``checkpoint_mb`` (default
@@ -46,7 +46,7 @@ once per step, as in the naive layer. Evaluation, and steps without gradients, t
 autograd path (nothing is kept).
 
 Candidates can leave the computation (:meth:`FastMixedLayer.set_active`, driven by
-:class:`~archtools.nn.fast_prune.CandidatePruner`); the layer then computes the sum over the
+:class:`~archtools.search.prune.CandidatePruner`); the layer then computes the sum over the
 active ones only, and its step costs what they cost.
 
 Example:
@@ -74,8 +74,8 @@ from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.blocks import InvertedBottleneck, MixedLayer, Skip
-from archtools.nn.fast_lean import BNPart, LeanExpand, LeanSpec, LeanTail, TailSpec
-from archtools.nn.fast_ops import (
+from archtools.nn.fused.lean import BNPart, LeanExpand, LeanSpec, LeanTail, TailSpec
+from archtools.nn.fused.ops import (
     CHANNELS_LAST,
     batch_norm_cat,
     conv1x1,
@@ -291,7 +291,7 @@ def _runs(kernels: Sequence[int], widths: Sequence[int]) -> tuple[tuple[int, int
 
 
 def _lean_ok(ch: _Chunk) -> bool:
-    """Whether :class:`~archtools.nn.fast_lean.LeanExpand` covers the chunk (even widths)."""
+    """Whether :class:`~archtools.nn.fused.lean.LeanExpand` covers the chunk (even widths)."""
     return all(b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width for b in ch.blocks)
 
 
@@ -633,3 +633,13 @@ def to_naive(net: nn.Module) -> nn.Module:
             naive.train(layer.training)
             layers[i] = naive
     return net
+
+
+def apply_live(layers: Sequence[nn.Module], live: Tensor) -> None:
+    """Set each :class:`FastMixedLayer` in ``layers`` to run the blocks ``live`` (16 x 19) marks.
+
+    Other layers (naive ones) are left alone: they keep running every block.
+    """
+    for i, layer in enumerate(layers):
+        if isinstance(layer, FastMixedLayer):
+            layer.set_active([bool(live[i, get_candidate(n).index]) for n in layer.names])

@@ -2,7 +2,7 @@
 
 Both products below return, for a window of bins ``[lo, hi]``, a guaranteed (lower, upper)
 bracket on the exact sum of the product histogram. The histograms are exact integer counts
-(e.g. floor-binned subset sums, :mod:`archtools.space.subset_sums`); leading empty bins are
+(e.g. floor-binned subset sums, :mod:`archtools.budget.sums`); leading empty bins are
 trimmed first (:func:`trim_leading`), which makes single-choice layers free.
 
 * :func:`direct_chain`: ``np.convolve`` on float64. All terms are non-negative, so every entry

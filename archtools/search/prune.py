@@ -5,7 +5,7 @@ A :class:`CandidatePruner` watches the live candidate weights (16 x 19, as
 ``threshold`` for ``patience`` consecutive updates leaves the computation for good. Its
 :attr:`~CandidatePruner.live` mask (16 x 19 bool) is what the expected-FLOPs term multiplies
 the weights by, so a pruned candidate costs nothing there either; :meth:`apply` tells the
-network's :class:`~archtools.nn.fast.FastMixedLayer` s which blocks to run. A layer always
+network's :class:`~archtools.nn.fused.layer.FastMixedLayer` s which blocks to run. A layer always
 keeps at least one candidate (its largest weight). The state (counters and mask) goes into
 checkpoints through :meth:`state_dict` / :meth:`load_state_dict`.
 
@@ -27,21 +27,10 @@ import torch
 from torch import Tensor, nn
 
 from archtools.errors import ArchtoolsError
-from archtools.nn.fast import FastMixedLayer
-from archtools.space.candidates import get_candidate
+from archtools.nn.fused.layer import apply_live
 
 DEFAULT_PRUNE_THRESHOLD = 0.01
 DEFAULT_PRUNE_PATIENCE = 50
-
-
-def apply_live(layers: Sequence[nn.Module], live: Tensor) -> None:
-    """Set each :class:`FastMixedLayer` in ``layers`` to run the blocks ``live`` (16 x 19) marks.
-
-    Other layers (naive ones) are left alone: they keep running every block.
-    """
-    for i, layer in enumerate(layers):
-        if isinstance(layer, FastMixedLayer):
-            layer.set_active([bool(live[i, get_candidate(n).index]) for n in layer.names])
 
 
 class CandidatePruner:

@@ -3,7 +3,7 @@
 Backward sampling through binned count tables would be uniform only over a binned set and costs
 ``O(bins)`` per sample and layer. :class:`BudgetSampler` instead proposes the fusion and 15
 layers independently from the saddle-point tilt ``exp(-theta s)`` of each subset's FLOPs
-(:func:`~archtools.space.subset_sums.saddle_theta`), draws the remaining layer exactly among
+(:func:`~archtools.budget.sums.saddle_theta`), draws the remaining layer exactly among
 the subsets that put the total in the window (counted in its sorted sums), and keeps each
 proposal with the probability that makes every architecture of the window equally likely.
 No binning enters; every sample fits by construction and is checked in integers.
@@ -27,7 +27,7 @@ from archtools.flops.tables import DEFAULT_KEYPOINTS
 from archtools.space.candidates import FULL_MASK
 from archtools.space.macro import NUM_LAYERS
 from archtools.space.searchspace import SearchSpace
-from archtools.space.subset_sums import PILOT_BINS, ceil_div, saddle_theta, space_sums, subset_masks
+from archtools.budget.sums import PILOT_BINS, ceil_div, saddle_theta, space_sums, subset_masks
 
 
 @dataclass
@@ -138,7 +138,7 @@ class BudgetSampler:
 
         Each proposal is kept with probability ``N exp(theta (fixed - F*)) / (Z M)``, so the
         acceptance times ``Z M exp(theta (F* - fixed))`` estimates ``N`` without bias: a check
-        of :func:`~archtools.space.budget.count_under_budget` independent of any convolution.
+        of :func:`~archtools.budget.count_under_budget` independent of any convolution.
         """
         p, m = self.stats.acceptance, self.stats.proposals
         if m == 0:

@@ -18,12 +18,12 @@ import numpy as np
 
 from archtools.flops.conventions import DEFAULT_CONVENTION
 from archtools.flops.tables import DEFAULT_KEYPOINTS, space_costs
-from archtools.space.budget_count import BudgetCount, count_under_budget
+from archtools.budget.count import BudgetCount, count_under_budget
 from archtools.space.candidates import NUM_CANDIDATES
-from archtools.space.certified_conv import direct_chain
+from archtools.budget._certified import direct_chain
 from archtools.space.macro import MAX_SIZE, MIN_SIZE
 from archtools.space.searchspace import SearchSpace
-from archtools.space.subset_sums import ceil_div, space_sums
+from archtools.budget.sums import ceil_div, space_sums
 
 DIST_BINS = 16384
 """Bins of the distribution histogram (direct convolution over the whole FLOPs range)."""

@@ -3,7 +3,7 @@
 The total FLOPs of an architecture is ``fixed + fusion + sum_l s_l``, with ``s_l`` the sum of the
 FLOPs of layer ``l``'s candidates (SPEC section 5); the 16 terms are independent, so the number
 of architectures under a budget is read off the convolution of the 16 per-layer subset-sum
-distributions (:mod:`archtools.space.subset_sums`, each exact over its ``2**19 - 1`` subsets).
+distributions (:mod:`archtools.budget.sums`, each exact over its ``2**19 - 1`` subsets).
 
 **Counting** (:func:`count_under_budget`). Every subset sum (in units of the gcd of all
 candidate FLOPs) is binned by ``k = floor(s / w)``, with remainder ``r = s - w k`` in
@@ -13,7 +13,7 @@ So, for the layer window ``[a, b]`` of one fusion: every architecture with
 ``ceil(a / w) <= S <= floor((b - R) / w)`` surely fits (a *lower* bound on the count), and only
 those with ``ceil((a - R) / w) <= S <= floor(b / w)`` can fit (an *upper* bound). The fusion is
 exact (each allowed fusion shifts the window by its own FLOPs). The counts per ``S`` come from
-a certified convolution with a proven error bound (:mod:`~archtools.space.certified_conv`),
+a certified convolution with a proven error bound (:mod:`~archtools.budget._certified`),
 folded into the bracket, so ``count_lower <= exact count <= count_upper`` always holds. The bin
 width is refined until ``(upper - lower) / upper <= rel_width``: a pilot at ~4096 bins by direct
 convolution (relative error ~1e-12, accurate far into the tails) measures the width, then an
@@ -47,15 +47,15 @@ Example:
 
 from __future__ import annotations
 
-from archtools.space.budget_count import BudgetCount, count_under_budget
-from archtools.space.budget_dist import (
+from archtools.budget.count import BudgetCount, count_under_budget
+from archtools.budget.dist import (
     BudgetBinding,
     FlopsDistribution,
     budget_binding,
     budget_report_section,
     flops_distribution,
 )
-from archtools.space.budget_sampler import (
+from archtools.budget.sampler import (
     BudgetSample,
     BudgetSampler,
     SampleStats,

@@ -1,6 +1,6 @@
 """Guaranteed brackets on the number of architectures within a FLOPs window.
 
-See :mod:`archtools.space.budget` for the method and its guarantee; this module holds
+See :mod:`archtools.budget` for the method and its guarantee; this module holds
 :func:`count_under_budget` and its :class:`BudgetCount`.
 
 Example:
@@ -22,10 +22,10 @@ from archtools.errors import ArchtoolsError
 from archtools.flops.conventions import DEFAULT_CONVENTION
 from archtools.flops.tables import DEFAULT_KEYPOINTS
 from archtools.space.candidates import FUSION_NAMES
-from archtools.space.certified_conv import direct_chain, tilted_fft_chain
+from archtools.budget._certified import direct_chain, tilted_fft_chain
 from archtools.space.macro import NUM_LAYERS
 from archtools.space.searchspace import SearchSpace
-from archtools.space.subset_sums import PILOT_BINS, SpaceSums, ceil_div, saddle_theta, space_sums
+from archtools.budget.sums import PILOT_BINS, SpaceSums, ceil_div, saddle_theta, space_sums
 
 EXACT_WORK = 2_000_000
 """Largest outer product (partial support x layer values) the exact integer path takes on."""

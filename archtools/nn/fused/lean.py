@@ -4,7 +4,7 @@ Under autograd, one inverted-bottleneck candidate keeps about five tensors of it
 width for the backward pass (each BN's input, each SiLU's input, each conv's input, the
 Squeeze-Excite product), and the fused layer adds concatenation copies and gradient
 accumulations on top. :class:`LeanExpand` computes the expansion part of a chunk (candidates
-sharing the depthwise kernel K; see :mod:`archtools.nn.fast`) as ONE autograd function:
+sharing the depthwise kernel K; see :mod:`archtools.nn.fused.layer`) as ONE autograd function:
 
     z1 (the Ghost-expansion 1x1 output) -> BN + SiLU = prim -> cheap depthwise -> c1
     -> BN + SiLU = cheap;  main depthwise KxK of prim and of cheap -> d_p, d_c
@@ -13,20 +13,20 @@ sharing the depthwise kernel K; see :mod:`archtools.nn.fast`) as ONE autograd fu
 and saves only the raw outputs of its convolutions (``z1``, ``c1``, ``d_p``, ``d_c``), the
 per-channel batch statistics and the (small) pooled vectors. Its backward recomputes each
 BN + SiLU from the saved raw tensor (elementwise passes; no matrix product is run twice)
-and applies the backward kernels directly (the native ones of :mod:`archtools.nn.kernels`
+and applies the backward kernels directly (the native ones of :mod:`archtools.nn.fused.kernels`
 on float32, aten's ``native_batch_norm_backward``, ``silu_backward`` and
 ``convolution_backward`` otherwise). No concatenation of the expansion is ever made: the
 main depthwise conv runs on the primary half and on the cheap half of every candidate's
 expansion separately (a depthwise conv is per channel), and the Ghost cheap convs of
 kernel 3 run as kernel 5 with zero-padded weights (their weight gradient is computed as a
 3x3 one on their channel range), so each stage is one op. A merged chunk
-(:data:`archtools.nn.fast.MERGE_PX`) pads its main depthwise kernels to the largest the
+(:data:`archtools.nn.fused.layer.MERGE_PX`) pads its main depthwise kernels to the largest the
 same way (``LeanSpec.main_groups``).
 
 Three refinements for the large early layers:
 
 - on planes of at least :data:`DW_ACT_MIN_PX` pixels the three depthwise convs run in
-  :func:`~archtools.nn.kernels.dw_act`, which applies the BN + SiLU of their input on the
+  :func:`~archtools.nn.fused.kernels.dw_act`, which applies the BN + SiLU of their input on the
   fly and sums the batch statistics of their output as it writes it: ``prim`` and ``cheap``
   are never stored in the forward pass (the backward makes them for the weight gradients);
 
@@ -34,7 +34,7 @@ Three refinements for the large early layers:
   scaling, projection and their backward in native kernels that recompute the activation
   of ``d_p`` / ``d_c`` on the fly: about nine passes (reads and writes) over each of them
   per step instead of about thirty, and no per-candidate products;
-- with ``LeanSpec.recompute`` (chunks above ``checkpoint_mb``, :mod:`archtools.nn.fast`)
+- with ``LeanSpec.recompute`` (chunks above ``checkpoint_mb``, :mod:`archtools.nn.fused.layer`)
   only the chunk's input is kept and the backward recomputes the four convolutions from
   it (a whole recomputation would also redo every statistic, SE and projection).
 
@@ -42,7 +42,7 @@ The function is exact: the same arithmetic as the naive blocks up to float summa
 (float64: ~1e-14 relative on whole layers; the tests require 1e-10). BN running statistics
 are updated once per forward, as each module's own forward would. It is used for CPU
 training steps with gradients when every candidate's expansion and output width are even
-(true throughout ``fpgnas-v1``); anything else takes the autograd path of :mod:`archtools.nn.fast`.
+(true throughout ``fpgnas-v1``); anything else takes the autograd path of :mod:`archtools.nn.fused.layer`.
 
 Example:
     >>> import torch
@@ -50,7 +50,7 @@ Example:
     >>> from archtools.space import LAYERS
     >>> naive = MixedLayer(LAYERS[2], ["k5_e3_g3", "k5_e6_g5"]).double().train()
     >>> x = torch.randn(4, 24, 8, 8, dtype=torch.float64, requires_grad=True)
-    >>> from archtools.nn.fast import FastMixedLayer
+    >>> from archtools.nn.fused.layer import FastMixedLayer
     >>> lean = FastMixedLayer.from_mixed(naive, checkpoint="lean")
     >>> w = torch.tensor([0.3, 0.7], dtype=torch.float64)
     >>> ga = torch.autograd.grad(lean(x, w).square().sum(), x)[0]
@@ -69,8 +69,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from archtools.nn import kernels
-from archtools.nn.fast_ops import (
+from archtools.nn.fused import kernels
+from archtools.nn.fused.ops import (
     CHANNELS_LAST,
     bn_momentum,
     depthwise_weight_grad,
@@ -131,10 +131,10 @@ class LeanSpec:
 def _stats(rows: Tensor, parts: Sequence[BNPart], eps: float) -> tuple[Tensor, Tensor]:
     """Batch (mean, inverse std) of ``rows``; advances the parts' running statistics.
 
-    On CPU float32 with the native kernels (:mod:`archtools.nn.kernels`) one statistics
+    On CPU float32 with the native kernels (:mod:`archtools.nn.fused.kernels`) one statistics
     pass; otherwise aten's batch-norm kernel. Either way the running statistics then advance
     as ``BatchNorm2d.forward`` does (unbiased variance,
-    :func:`~archtools.nn.fast_ops.bn_momentum`).
+    :func:`~archtools.nn.fused.ops.bn_momentum`).
     """
     if _native(rows):
         return _given_stats(*kernels.bn_stats(rows), parts, eps, rows.shape[0])
@@ -147,7 +147,7 @@ def _given_stats(
     mean: Tensor | None, var: Tensor | None, parts: Sequence[BNPart], eps: float, count: int
 ) -> tuple[Tensor, Tensor]:
     """:func:`_stats` from a batch mean and biased variance of ``count`` rows summed elsewhere
-    (:func:`~archtools.nn.kernels.bn_stats`, :func:`~archtools.nn.kernels.dw_act`)."""
+    (:func:`~archtools.nn.fused.kernels.bn_stats`, :func:`~archtools.nn.fused.kernels.dw_act`)."""
     assert mean is not None and var is not None
     _advance_running(parts, mean, var, count)
     return mean, torch.rsqrt(var + eps)
@@ -155,11 +155,11 @@ def _given_stats(
 
 DW_ACT_MIN_PX = 256
 """Chunks whose input has at least this many pixels (16x16; at 128x128 input, layers 0-4)
-run their depthwise convs through :func:`~archtools.nn.kernels.dw_act`: each conv applies
+run their depthwise convs through :func:`~archtools.nn.fused.kernels.dw_act`: each conv applies
 its input's BN + SiLU on the fly and sums its output's statistics as it writes it (three
 passes over memory fewer than activation, oneDNN conv and statistics; the Ghost cheap conv
 and the main depthwise conv of the primary half read the expansion in one pass; figures
-in :func:`~archtools.nn.kernels.dw_act`). At 4x4 the padding dominates its rows (6.3 against 2.7 ms
+in :func:`~archtools.nn.fused.kernels.dw_act`). At 4x4 the padding dominates its rows (6.3 against 2.7 ms
 for a (8, 9600, 4, 4) pair), and at 8x8 a step's layers were no faster (layer 8: 10%
 slower), hence the threshold (``reports/bench-supernet.md``)."""
 
@@ -233,7 +233,7 @@ def _dw_input_grad(g4: Tensor, x4: Tensor, w: Tensor, stride: int) -> Tensor:
 
     At stride 1 it is the forward conv of ``g4`` with the flipped kernel, which oneDNN runs
     15-40% faster than its backward-data kernel (measured on this project's CPU); on large
-    planes (:data:`DW_ACT_MIN_PX`) the native :func:`~archtools.nn.kernels.dw_act` runs it.
+    planes (:data:`DW_ACT_MIN_PX`) the native :func:`~archtools.nn.fused.kernels.dw_act` runs it.
     """
     k, c = w.shape[-1], x4.shape[1]
     p = k // 2
@@ -334,13 +334,13 @@ SEBack = Callable[[Tensor, Tensor], tuple[Tensor, Tensor, list[Tensor]]]
 FUSED_Q = 20
 """Projections with at most this many Ghost-primary outputs per candidate (``fpgnas-v1``
 layers 0-3, the large ones) run Squeeze-Excite scaling, projection and their backward in the
-native kernels (:func:`~archtools.nn.kernels.proj_forward`): the activations of the main
+native kernels (:func:`~archtools.nn.fused.kernels.proj_forward`): the activations of the main
 depthwise BN + SiLU are recomputed on the fly and never stored. Wider ones are compute-bound
 products that MKL serves better."""
 
 
 def _conv_fused(rows: Tensor, h: int, w: int) -> bool:
-    """Whether a chunk's depthwise convs run in :func:`~archtools.nn.kernels.dw_act`."""
+    """Whether a chunk's depthwise convs run in :func:`~archtools.nn.fused.kernels.dw_act`."""
     return h * w >= DW_ACT_MIN_PX and _native(rows)
 
 
@@ -368,7 +368,7 @@ def _fused_back(
 ) -> tuple[list[Tensor], HalfGrads, HalfGrads, Sequence[Tensor]]:
     """Backward of SE, projection and the halves' BN + SiLU in the native kernels.
 
-    Per half, :func:`~archtools.nn.kernels.proj_backward` gives the per-sample products
+    Per half, :func:`~archtools.nn.fused.kernels.proj_backward` gives the per-sample products
     ``T[n, o, c]`` of the output gradient and the activation; the projection's weight
     gradient is ``sum_n e[n, c] T[n, o, c]`` and the SE factor's ``sum_o W[o, c] T[n, o, c]``;
     then one fused BN + SiLU backward computes the activation's gradient on the fly.

@@ -7,7 +7,7 @@ weight gradient takes ~120 ms where the 3x3 one takes 0.4 ms). This module holds
 kernel for that gradient on channels-last tensors and compiles it with the system C compiler
 into a cache directory the first time it is needed (about a second; no torch headers, no
 ninja). Where no compiler is found, or ``ARCHTOOLS_NATIVE=0`` is set, :func:`available`
-returns False and :mod:`archtools.nn.fast_ops` keeps its pure-torch path (column strips).
+returns False and :mod:`archtools.nn.fused.ops` keeps its pure-torch path (column strips).
 
 The kernel: for every output row ``(n, oh)`` and every tap ``(i, j)``, it accumulates
 ``g[n, oh, ow, c] * x[n, oh*s + i - p, ow*s + j - p, c]`` over ``ow`` in registers, in
@@ -23,7 +23,7 @@ so results repeat exactly for a given thread count; they agree with oneDNN's to 
 rounding.
 
 The same library holds fused batch-norm + SiLU kernels for the lean training path
-(:mod:`archtools.nn.fast_lean`): :func:`bn_stats` (float64 sums, one pass),
+(:mod:`archtools.nn.fused.lean`): :func:`bn_stats` (float64 sums, one pass),
 :func:`silu_affine` (normalise + SiLU, one pass) and :func:`bn_silu_backward` (two passes
 instead of aten's five). Their exponential is a Cephes-style polynomial (~1e-7 relative).
 :func:`dw_act` runs depthwise convs of a BN + SiLU activation without storing it: the

@@ -1,4 +1,4 @@
-"""Fused building ops of the fast supernet layer (:mod:`archtools.nn.fast`).
+"""Fused building ops of the fast supernet layer (:mod:`archtools.nn.fused.layer`).
 
 Each op computes, over channels concatenated from several candidates, exactly what the
 per-candidate modules of :mod:`archtools.nn.ops` compute one by one, reading those modules'
@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from archtools.nn import kernels
+from archtools.nn.fused import kernels
 
 CHANNELS_LAST = torch.channels_last
 STRIP = 3
@@ -144,7 +144,7 @@ def batch_norm_cat(
 def depthwise_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
     """Weight gradient (C, 1, k, k) of a depthwise conv (stride s, pad p) on CPU.
 
-    K <= 3: oneDNN's depthwise kernel. K > 3: the native kernel (:mod:`archtools.nn.kernels`)
+    K <= 3: oneDNN's depthwise kernel. K > 3: the native kernel (:mod:`archtools.nn.fused.kernels`)
     for float32 where it is available, else oneDNN's depthwise kernel in column strips of
     width <= 3 (its generic path for wide kernels is slow).
 
