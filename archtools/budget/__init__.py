@@ -55,6 +55,7 @@ from archtools.budget.dist import (
     budget_report_section,
     flops_distribution,
 )
+from archtools.budget.fit import BudgetFit, exact_flops, fit_spec, fit_to_budget, min_flops
 from archtools.budget.sampler import (
     BudgetSample,
     BudgetSampler,
@@ -65,6 +66,7 @@ from archtools.budget.sampler import (
 __all__ = [
     "BudgetBinding",
     "BudgetCount",
+    "BudgetFit",
     "BudgetSample",
     "BudgetSampler",
     "FlopsDistribution",
@@ -72,6 +74,10 @@ __all__ = [
     "budget_binding",
     "budget_report_section",
     "count_under_budget",
+    "exact_flops",
+    "fit_spec",
+    "fit_to_budget",
     "flops_distribution",
+    "min_flops",
     "sample_under_budget",
 ]
