@@ -39,7 +39,8 @@ from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_cos
 from archtools.io import atomic_write_text
 from archtools.search.prune import DEFAULT_PRUNE_PATIENCE, DEFAULT_PRUNE_THRESHOLD
 from archtools.nn.gates import GATES, gate_name
-from archtools.search.schedules import ScheduleKind
+from archtools.budget.fit import FitMode
+from archtools.search.schedules import DEFAULT_LAMBDA, ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
 from archtools.space.searchspace import SearchSpace
 from archtools.space.shapes import propagate
@@ -153,16 +154,27 @@ class SearchConfig(RunConfig):
     eps_end: float | None = Field(None, gt=0, description="default: the gate's")
     eps_schedule: ScheduleKind = "exponential"
     flops_unit: Literal["gflops", "budget"] = Field(
-        "gflops", description="hinge excess in GFLOPs (paper) or in units of the budget"
+        "budget",
+        description="hinge excess in units of the budget (default: binds at every resolution) "
+        "or in GFLOPs (the paper's; binds only where candidates cost ~1 GFLOPs, i.e. 512 x 512)",
     )
-    lambda_start: float = Field(0.1, ge=0)
-    lambda_end: float = Field(1.0, ge=0)
+    lambda_start: float = Field(
+        DEFAULT_LAMBDA["budget"][0], ge=0, description="default: the FLOPs unit's"
+    )
+    lambda_end: float = Field(
+        DEFAULT_LAMBDA["budget"][1], ge=0, description="default: the FLOPs unit's"
+    )
     lambda_schedule: ScheduleKind = "linear"
     tau_start: float = Field(5.0, gt=0)
     tau_end: float = Field(0.5, gt=0)
     tau_schedule: ScheduleKind = "exponential"
     alpha_init: float = 1.0
     threshold: float = Field(0.5, gt=0, lt=1, description="discretisation threshold")
+    fit: FitMode = Field(
+        "budget",
+        description="fit the thresholded architecture to the budget (archtools.budget.fit): "
+        "budget (remove candidates until it fits), fill (then add back while it fits), none",
+    )
     sync_check_every: int = Field(25, ge=1, description="DDP: compare alphas across ranks")
     impl: Literal["fast", "naive"] = Field(
         "fast", description="supernet layers: fast (fused, archtools.nn.fused.layer) or naive"
@@ -191,6 +203,15 @@ class SearchConfig(RunConfig):
     @classmethod
     def _gate(cls, v: str) -> str:
         return gate_name(v)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _lambda_of_unit(cls, data: Any) -> Any:
+        """Lambda's start and end default to those of the FLOPs unit (``DEFAULT_LAMBDA``)."""
+        if isinstance(data, dict) and data.get("flops_unit") in DEFAULT_LAMBDA:
+            start, end = DEFAULT_LAMBDA[data["flops_unit"]]
+            data = {"lambda_start": start, "lambda_end": end, **data}
+        return data
 
     def space(self) -> SearchSpace:
         """The (restricted) search space held by the supernet."""

@@ -8,6 +8,11 @@
 Ties go to the lower canonical index. The result is an :class:`~archtools.spec.ArchSpec` with
 the provenance in ``meta``.
 
+With a budget, the thresholded architecture is then fitted to it (``fit: budget``, the
+default; :func:`archtools.budget.fit.fit_to_budget`, exact with the analytic tables): the
+spec is the fitted one and ``meta["fit"]`` holds the expected, thresholded and fitted GFLOPs
+side by side with their gaps to the budget (:class:`Discretization`).
+
 Example:
     >>> import numpy as np
     >>> w = np.zeros((16, 19)); w[:, 0] = 0.9; w[:, 18] = 0.6; w[3] = 0.2; w[3, 5] = 0.3
@@ -21,11 +26,14 @@ Example:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from archtools.budget.fit import BudgetFit, fit_to_budget
 from archtools.errors import ArchtoolsError
+from archtools.flops import DEFAULT_CONVENTION, GFLOP, expected_flops, space_costs
 from archtools.space.arch import Arch
 from archtools.space.candidates import NUM_CANDIDATES, NUM_FUSIONS
 from archtools.space.macro import NUM_LAYERS
@@ -69,7 +77,43 @@ def discretize(
     return Arch(tuple(mask_ints(sel)), fusion)
 
 
-def supernet_spec(
+@dataclass(frozen=True)
+class Discretization:
+    """A supernet's discretisation: the (fitted) spec and its FLOPs against the budget.
+
+    Attributes:
+        spec: the spec (fitted when ``fit`` is not None; ``meta["fit"]`` = :meth:`as_dict`).
+        expected_gflops: the expected GFLOPs of the weights (fusion at its probabilities).
+        fit: the fit (None without a budget).
+    """
+
+    spec: ArchSpec
+    expected_gflops: float
+    fit: BudgetFit | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """Expected, thresholded and fitted GFLOPs side by side, gaps relative to the budget."""
+        return fit_summary(self.expected_gflops, self.fit)
+
+
+def fit_summary(expected_gflops: float, fit: BudgetFit | None) -> dict[str, Any]:
+    """Expected, thresholded and fitted GFLOPs side by side, gaps relative to the budget."""
+    if fit is None:
+        return {"fit": None, "expected_gflops": round(expected_gflops, 6)}
+    d = fit.as_dict()
+    b = d["budget_gflops"]
+    head = {
+        "fit": d.pop("fit"),
+        "budget_gflops": d.pop("budget_gflops"),
+        "expected_gflops": round(expected_gflops, 6),
+        "thresholded_gflops": d.pop("thresholded_gflops"),
+        "fitted_gflops": d.pop("fitted_gflops"),
+        "expected_gap": round((expected_gflops - b) / b, 6),
+    }
+    return {**head, **d}
+
+
+def supernet_discretization(
     supernet: Any,
     *,
     height: int,
@@ -77,10 +121,21 @@ def supernet_spec(
     threshold: float = DEFAULT_THRESHOLD,
     name: str = "search",
     meta: dict[str, Any] | None = None,
-) -> ArchSpec:
-    """The spec of a :class:`~archtools.nn.supernet.Supernet`'s current discretisation.
+    fit: str | None = None,
+    budget_gflops: float | None = None,
+    convention: str = DEFAULT_CONVENTION,
+) -> Discretization:
+    """The discretisation of a :class:`~archtools.nn.supernet.Supernet`, fitted to the budget.
 
-    ``meta`` gets ``gate``, ``selection`` and ``threshold`` added to what is given.
+    Args:
+        supernet: the supernet.
+        height, width: the search resolution.
+        threshold: the keep threshold of threshold gates.
+        name: the spec's name.
+        meta: provenance; ``gate``, ``selection``, ``threshold`` and ``fit`` are added.
+        fit: ``budget``, ``fill`` or ``none`` (default: ``budget`` when there is a budget).
+        budget_gflops: the budget (default: ``meta["budget_gflops"]``, if any).
+        convention: the FLOPs convention of the budget.
     """
     import torch
 
@@ -92,6 +147,64 @@ def supernet_spec(
     gate = supernet.gate
     arch = discretize(w, p, held, fheld, selection=gate.selection, threshold=threshold)
     info = {"gate": gate.name, "selection": gate.selection, "threshold": threshold, **(meta or {})}
-    return ArchSpec.from_arch(
+    costs = space_costs(height, width, supernet.keypoints, convention)
+    expected = float(expected_flops(costs, w.astype(np.float64), p.astype(np.float64))) / GFLOP
+    budget = budget_gflops if budget_gflops is not None else info.get("budget_gflops")
+    result = None
+    if budget is not None:
+        result = fit_to_budget(
+            arch, w, p, int(np.floor(float(budget) * GFLOP)), costs,
+            held=held, fusion_held=fheld, mode=fit or "budget",
+        )
+        arch = result.arch
+    if result is not None:
+        info["fit"] = fit_summary(expected, result)
+    spec = ArchSpec.from_arch(
         arch, name=name, height=height, width=width, keypoints=supernet.keypoints, meta=info
     )
+    return Discretization(spec, expected, result)
+
+
+def supernet_spec(
+    supernet: Any,
+    *,
+    height: int,
+    width: int,
+    threshold: float = DEFAULT_THRESHOLD,
+    name: str = "search",
+    meta: dict[str, Any] | None = None,
+    fit: str | None = None,
+    budget_gflops: float | None = None,
+    convention: str = DEFAULT_CONVENTION,
+) -> ArchSpec:
+    """The spec of :func:`supernet_discretization` (fitted when there is a budget)."""
+    spec = supernet_discretization(
+        supernet,
+        height=height,
+        width=width,
+        threshold=threshold,
+        name=name,
+        meta=meta,
+        fit=fit,
+        budget_gflops=budget_gflops,
+        convention=convention,
+    ).spec
+    return spec
+
+
+def run_fields(spec: ArchSpec, cfg: Any) -> dict[str, Any]:
+    """``run.json``'s ``objective`` and ``discretization`` of a search's final spec and config.
+
+    Args:
+        spec: the spec :func:`supernet_spec` returned (its ``meta["fit"]`` is read).
+        cfg: the resolved :class:`~archtools.search.config.SearchConfig`.
+    """
+    from archtools.search.objective import objective_summary
+
+    costs = space_costs(cfg.height, cfg.width, cfg.keypoints, cfg.convention)
+    objective = objective_summary(
+        costs, float(cfg.budget_gflops), cfg.flops_unit, cfg.lambda_start, cfg.lambda_end,
+        cfg.lambda_schedule,
+    )
+    disc = {k: v for k, v in spec.meta.get("fit", {}).items() if k != "moves"}
+    return {"objective": objective, "discretization": disc}

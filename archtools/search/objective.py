@@ -1,5 +1,23 @@
 """The search objective: task loss on heatmaps + lambda * ReLU(FLOPs_total - budget) (paper eq. 3).
 
+**Why the hinge is measured in budgets by default.** The architecture step's gradient on a
+candidate's weight ``w_li`` is ``dL_task/dw_li + lambda * F_li / U`` while the budget is
+exceeded, with ``U`` 1 GFLOPs (``flops_unit: gflops``, the paper) or the budget
+(``flops_unit: budget``, the default). AdamW moves each alpha by about its learning rate in
+the direction of that sum's sign, so the budget binds when ``lambda * F_li / U`` outweighs the
+task gradient (of order 0.01-0.1 on the heatmap KL here). A candidate's FLOPs scale with the
+input area: at 512 x 512 they are about 64 times those at 64 x 64 (:func:`hinge_scale` reads
+them off the analytic tables). In GFLOPs with the paper's lambda 0.1 -> 1 the penalty per unit
+weight at lambda 1 is ``F_li / 1e9``: median 0.04 (up to 1.2) at 512 x 512, where the paper
+ran, but 64 times less at 64 x 64 (median 7e-4, up to 0.018), below the task gradient: there
+the paper's hinge does not bind. In budgets, ``F_li / B`` does not change with the resolution
+when the budget is the same share of the supernet, so one lambda (10 -> 100) gives a penalty
+per unit weight of median 0.4-1.4 at lambda 100 (README's 0.05 GFLOPs at 64 x 64; the paper's
+10 and 5 GFLOPs at 512 x 512), above the task gradient: the budget binds at 64 x 64 as at
+512 x 512, as far as the architecture learning rate lets the alphas move (AdamW moves each by
+at most about its learning rate per step, whatever the gradient's size). ``run.json`` records
+the choice (:func:`objective_summary`).
+
 Task losses (on ``(N, K, h, w)`` predictions and Gaussian targets, keypoints weighted by their
 visibility so that an absent keypoint counts for nothing):
 
@@ -33,8 +51,9 @@ Example:
 
 from __future__ import annotations
 
-from typing import Literal, cast
+from typing import Any, Literal, cast
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -116,6 +135,57 @@ class FlopsTerm:
     def supernet_gflops(self) -> float:
         """GFLOPs of the whole supernet (every candidate, every fusion)."""
         return self.costs.supernet_flops / GFLOP
+
+
+def hinge_scale(costs: SpaceCosts, budget_gflops: float, unit: str) -> dict[str, float]:
+    """The hinge's gradient per unit weight and lambda, ``F_li / U``, over the candidates.
+
+    Args:
+        costs: the cost table at the search resolution.
+        budget_gflops: the budget.
+        unit: ``gflops`` (``U`` = 1 GFLOPs) or ``budget`` (``U`` = the budget).
+
+    Returns:
+        ``min``, ``median`` and ``max`` of ``F_li / U`` over the 16 x 19 candidates.
+
+    Example:
+        >>> from archtools.flops import space_costs
+        >>> small, big = space_costs(64, 64, 9), space_costs(512, 512, 9)
+        >>> a = hinge_scale(small, 0.1, "budget")["median"]
+        >>> b = hinge_scale(big, 0.1 * big.supernet_flops / small.supernet_flops, "budget")
+        >>> abs(b["median"] / a - 1) < 0.05  # the same share of the supernet: the same strength
+        True
+    """
+    if unit not in FLOPS_UNITS:
+        raise ArchtoolsError(f"unknown FLOPs unit {unit!r} (valid: {', '.join(FLOPS_UNITS)})")
+    per = costs.candidate_flops.astype(float) / GFLOP / (budget_gflops if unit == "budget" else 1.0)
+    return {"min": float(per.min()), "median": float(np.median(per)), "max": float(per.max())}
+
+
+def objective_summary(
+    costs: SpaceCosts,
+    budget_gflops: float,
+    unit: str,
+    lambda_start: float,
+    lambda_end: float,
+    schedule: str,
+) -> dict[str, Any]:
+    """What ``run.json`` records of the FLOPs term: unit, lambda, its scale and why."""
+    scale = hinge_scale(costs, budget_gflops, unit)
+    why = (
+        "excess over the budget divided by the budget: lambda * F_li / budget does not depend "
+        "on the resolution, so the budget binds at 64x64 as at 512x512"
+        if unit == "budget"
+        else "the paper's hinge in GFLOPs: lambda * F_li / 1 GFLOPs binds only where candidates "
+        "cost tenths of GFLOPs (512x512); at CPU sizes it is far weaker than the task gradient"
+    )
+    return {
+        "flops_unit": unit,
+        "hinge": "lambda * relu(flops - budget)" + (" / budget" if unit == "budget" else ""),
+        "lambda": {"start": lambda_start, "end": lambda_end, "schedule": schedule},
+        "penalty_per_weight_at_lambda_end": {k: round(v * lambda_end, 6) for k, v in scale.items()},
+        "why": why,
+    }
 
 
 FlopsUnit = Literal["gflops", "budget"]

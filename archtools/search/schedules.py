@@ -8,7 +8,10 @@ Kinds: ``constant`` (always ``start``), ``linear``, ``cosine`` (half a cosine, a
 ``torch.optim.lr_scheduler.CosineAnnealingLR``), ``exponential`` (geometric from ``start`` to
 ``end``; both must be > 0).
 
-Defaults (SPEC section 9): lambda linear 0.1 -> 1; architecture lr cosine 1e-2 -> 1e-4; eps
+Defaults (SPEC section 9): lambda linear, 10 -> 100 on the hinge in units of the budget
+(``flops_unit: budget``, the default) and the paper's 0.1 -> 1 on the hinge in GFLOPs
+(``flops_unit: gflops``) (:data:`DEFAULT_LAMBDA`; why in :mod:`archtools.search.objective`);
+architecture lr cosine 1e-2 -> 1e-4; eps
 exponential 0.1 -> 1e-3 for the polarized gate (start from the paper, end chosen here); the
 Gumbel temperature exponential 5 -> 0.5 (FBNet starts at 5; the end is chosen here).
 
@@ -30,6 +33,9 @@ from dataclasses import dataclass
 from typing import Literal, get_args
 
 from archtools.errors import ArchtoolsError
+
+DEFAULT_LAMBDA: dict[str, tuple[float, float]] = {"budget": (10.0, 100.0), "gflops": (0.1, 1.0)}
+"""Default (start, end) of lambda for each FLOPs unit of the hinge."""
 
 ScheduleKind = Literal["constant", "linear", "cosine", "exponential", "logcosine"]
 SCHEDULE_KINDS: tuple[str, ...] = get_args(ScheduleKind)
