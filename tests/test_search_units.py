@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,7 @@ import torch
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
 from archtools.flops import expected_flops, space_costs
 from archtools.nn import build_network
+from archtools.nn.gates import GATES, get_gate
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from archtools.search.config import (
@@ -23,11 +26,11 @@ from archtools.search.config import (
 )
 from archtools.search.data import BatchOrder
 from archtools.search.discretize import discretize, supernet_spec
-from archtools.nn.gates import GATES, get_gate
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
 from archtools.search.schedules import Schedule
 from archtools.search.trace import CsvAppender, truncate_csv
 from archtools.space import CANDIDATE_NAMES, FUSION_TAPS, LAYERS, Arch
+from archtools.space.selection import GATE_RULES
 
 TINY = 32
 SMALL_SET = ["k3_e1_g3", "k3_e3_g5", "skip"]
@@ -70,6 +73,58 @@ def test_sigmoid_gate_scale_grows_as_eps_decays() -> None:
     assert torch.allclose(gate(a, m, 0.25), torch.sigmoid(a * 4))
     soft, sharp = gate(a, m, 1.0), gate(a, m, 0.01)
     assert float(sharp[0, 0]) > float(soft[0, 0]) and float(sharp[0, 1]) < float(soft[0, 1])
+
+
+@pytest.mark.parametrize("name", sorted(GATE_RULES))
+@pytest.mark.parametrize("eps", [0.5, 1e-3])
+def test_torch_gate_equals_numpy_reference(name: str, eps: float) -> None:
+    """nn.gates' torch formula and its autograd gradient equal space.selection's numpy ones."""
+    rule, gate = GATE_RULES[name], get_gate(name)
+    assert (gate.name, gate.selection, gate.default_eps, gate.uses_eps) == (
+        rule.name,
+        rule.selection,
+        rule.default_eps,
+        rule.uses_eps,
+    )
+    gen = torch.Generator().manual_seed(3)
+    alpha = torch.randn(16, 19, generator=gen, dtype=torch.float64).requires_grad_()
+    mask = torch.rand(16, 19, generator=gen) > 0.4
+    mask[:, 7] = True
+    upstream = torch.randn(16, 19, generator=gen, dtype=torch.float64)
+    w = gate(alpha, mask, eps)
+    (w * upstream).sum().backward()
+    a, m = alpha.detach().numpy(), mask.numpy()
+    ref = rule.weights(a, m, eps)
+    np.testing.assert_allclose(w.detach().numpy(), ref, rtol=1e-12, atol=1e-15)
+    grad = rule.vjp(a, ref, m, eps, upstream.numpy())
+    assert alpha.grad is not None
+    np.testing.assert_allclose(alpha.grad.numpy(), grad, rtol=1e-9, atol=1e-12)
+
+
+def test_search_config_parses_without_torch() -> None:
+    """Gate and pruning defaults come from torch-free space.selection: no torch for a config."""
+    code = (
+        "import sys\n"
+        "from archtools.search.config import build_search_config\n"
+        "cfg = build_search_config({'gate': 'dnal'}, {'steps': 2}).resolved()\n"
+        "assert cfg.eps_start == 1.0, cfg\n"
+        "import archtools.search\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'fvcore')))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "[]"
+
+
+def test_search_package_names_resolve() -> None:
+    """Every lazily loaded name of archtools.search is the object, not a same-named submodule."""
+    code = (
+        "import archtools.search as s\n"
+        "bad = [n for n in s.__all__ if getattr(s, n).__name__ != n]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # -- schedules -----------------------------------------------------------------------------

@@ -3,8 +3,10 @@
 The rule (chosen in the foundation issue): a candidate is kept when its weight is at least the
 threshold; a layer left empty keeps its largest-weight candidate; the fusion is the argmax of
 its probabilities. DARTS traces (softmax gates) keep the argmax of each layer instead, as the
-DARTS paper does: that mode is chosen from the run's config when it names the gate, else when
-every layer's weights sum to 1 at every step, and can be forced with ``mode="argmax"``.
+DARTS paper does: in ``auto`` mode the rule is the gate kind's
+(:func:`~archtools.space.selection.selection_of`), the kind read from the run's config when it
+names the gate, else detected (every layer's weights sum to 1 at every step: softmax); either
+rule can be forced with ``mode``.
 
 :func:`select` (from :mod:`archtools.space.selection`, the one home of the rule, shared with
 the trainer) applies it to any stack of weights, (..., 16, 19), so the FLOPs curve of a whole
@@ -31,7 +33,10 @@ from archtools.errors import ArchtoolsError, unknown_name
 from archtools.space.arch import Arch
 from archtools.space.selection import (
     DEFAULT_THRESHOLD,
+    GATE_RULES,
     fusion_choice,
+    gate_kind,
+    gate_name,
     mask_ints,
     select,
 )
@@ -48,7 +53,7 @@ __all__ = [
 ]
 
 MODES: Final = ("auto", "threshold", "argmax")
-"""Discretisation modes: ``auto`` picks ``argmax`` for softmax gates, else ``threshold``."""
+"""Discretisation modes: ``auto`` picks the gate kind's rule (``threshold`` when it is unknown)."""
 
 
 def check_threshold(threshold: float) -> float:
@@ -60,15 +65,22 @@ def check_threshold(threshold: float) -> float:
 
 
 def resolve_mode(trace: Trace, mode: str = "auto", gate: str | None = None) -> tuple[str, str]:
-    """(mode, why) for a trace: the explicit mode, else argmax for softmax gates."""
+    """(mode, why) for a trace: the explicit mode, else the rule of its gate kind.
+
+    Example:
+        >>> from archtools.analysis.synth import synth_trace
+        >>> resolve_mode(synth_trace(steps=2, height=64, width=64), gate="darts")
+        ('argmax', 'softmax (DARTS) gates, given: argmax per layer')
+    """
     if mode not in MODES:
         raise unknown_name("mode", mode, MODES)
-    kind = gate or trace.gate
+    kind = gate_kind(trace.gate) if gate is None else gate_name(gate, where="--gate")
     if mode != "auto":
         return mode, "requested"
     src = "given" if gate else trace.info.gate_source
-    if kind == "softmax":
-        return "argmax", f"softmax (DARTS) gates, {src}: argmax per layer"
+    rule = GATE_RULES.get(kind)
+    if rule is not None and rule.selection == "argmax":
+        return "argmax", f"{kind} ({rule.method}) gates, {src}: argmax per layer"
     return (
         "threshold",
         f"{kind} gates, {src}: weight >= threshold, an empty layer keeps its largest",
@@ -131,7 +143,7 @@ def discretize(
         "threshold": t if m == "threshold" else None,
         "mode": m,
         "mode_reason": why,
-        "gate": gate or trace.gate,
+        "gate": trace.gate if gate is None else gate_name(gate),
         "empty_layers_kept_largest": fallback,
         "fusion_probabilities": [round(float(p), 6) for p in trace.fusion[i]],
         "budget_gflops": info.budget_gflops,

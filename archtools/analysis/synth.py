@@ -5,13 +5,16 @@ gate has a hidden utility, the task pulls useful gates up, the hinge
 ``lambda * ReLU(FLOPs_expected - budget)`` (paper eq. 3, FLOPs from :mod:`archtools.flops`)
 pushes expensive ones down while the expected FLOPs exceed the budget, and noisy gradients make
 gates near the edge flip. The architecture parameters follow AdamW with a cosine learning
-rate, the gate's epsilon decays geometrically (0.1 to 1e-3), lambda rises linearly from 0.1 to
-1 (paper defaults, SPEC section 9). So the gates polarise toward 0 and 1, the expected FLOPs
+rate, the gate's epsilon decays geometrically along the polarized gate's default schedule (0.1
+to 1e-3, for every gate kind), lambda rises linearly from 0.1 to 1 (paper defaults, SPEC
+section 9). So the gates polarise toward 0 and 1, the expected FLOPs
 fall to the budget and hover there, and a few gates cross the threshold more than once.
 The fusion is a softmax over 4 logits (its logged weight is the probability).
 
 ``gate`` picks the gate function: ``polarized`` (``a^2 / (a^2 + eps)``), ``softmax`` (DARTS,
-per layer) or ``sigmoid`` (DNAL, ``sigmoid(a / eps)``).
+per layer) or ``sigmoid`` (DNAL, ``sigmoid(a / eps)``); the formulas and their gradients are
+the numpy references of :data:`archtools.space.selection.GATE_RULES`, the ones the trainer's
+torch gates are tested against.
 
 Example:
     >>> g, s = synth_frames(steps=30, height=64, width=64, seed=1)
@@ -26,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -48,39 +50,18 @@ from archtools.flops import space_costs
 from archtools.io import atomic_open, atomic_write_text
 from archtools.space.candidates import NUM_CANDIDATES, NUM_FUSIONS
 from archtools.space.macro import FUSION_LAYER_INDEX, NUM_LAYERS
+from archtools.space.selection import GATE_RULES, softmax_weights
 
 DEFAULT_BUDGET_SHARE: Final = 0.45
 """Default budget: this share of the expected FLOPs at the initial gates (polarized gates at
 512 x 512: about 10 of 22 GFLOPs, the paper's budget A)."""
-EPS_START: Final = 0.1
-EPS_END: Final = 1e-3
+EPS_START, EPS_END = GATE_RULES["polarized"].default_eps
+"""The eps schedule of the simulator, whatever the gate (the paper's polarized gates)."""
 
 Array = np.ndarray
-GateFn = Callable[[Array, float], tuple[Array, Array]]
 
-
-def _polarized(a: Array, eps: float) -> tuple[Array, Array]:
-    d = a * a + eps
-    return a * a / d, 2 * a * eps / (d * d)
-
-
-def _sigmoid(a: Array, eps: float) -> tuple[Array, Array]:
-    w = 1.0 / (1.0 + np.exp(-np.clip(a / eps, -60.0, 60.0)))
-    return w, w * (1 - w) / eps
-
-
-def _softmax(a: Array, eps: float) -> tuple[Array, Array]:
-    e = np.exp(a - a.max(axis=-1, keepdims=True))
-    w = e / e.sum(axis=-1, keepdims=True)
-    return w, w  # marker: handled by _chain (softmax needs the full Jacobian-vector product)
-
-
-GATES: Final[dict[str, tuple[GateFn, float]]] = {
-    "polarized": (_polarized, 1.0),
-    "softmax": (_softmax, 0.0),
-    "sigmoid": (_sigmoid, 0.05),
-}
-"""Gate functions of the simulator and the initial alpha of each."""
+INITIAL_ALPHA: Final[dict[str, float]] = {"polarized": 1.0, "softmax": 0.0, "sigmoid": 0.05}
+"""The initial alpha of the simulator per gate kind (one entry per kind of ``GATE_RULES``)."""
 
 
 def default_budget(gate: str, height: int, width: int, keypoints: int = 9) -> float:
@@ -90,18 +71,11 @@ def default_budget(gate: str, height: int, width: int, keypoints: int = 9) -> fl
         >>> default_budget("polarized", 512, 512)
         10.1
     """
-    fn, a0 = GATES[gate]
     sc = space_costs(height, width, keypoints)
-    w, _ = fn(np.full(sc.candidate_flops.shape, a0), EPS_START)
+    a0 = np.full(sc.candidate_flops.shape, INITIAL_ALPHA[gate])
+    w = GATE_RULES[gate].weights(a0, None, EPS_START)
     e = (w * sc.candidate_flops).sum() + sc.fusion_flops.mean() + sc.fixed_flops
     return float(f"{DEFAULT_BUDGET_SHARE * e / GFLOP:.3g}")
-
-
-def _chain(kind: str, w: Array, dw: Array, g: Array) -> Array:
-    """dL/dalpha from dL/dweight ``g``."""
-    if kind == "softmax":
-        return w * (g - (w * g).sum(axis=-1, keepdims=True))
-    return g * dw
 
 
 class _AdamW:
@@ -146,8 +120,8 @@ def synth_frames(
         The long gate table (``candidate`` categorical) and the scalar log (one row per logged
         step, with ``lr_arch`` and ``lr_weights``).
     """
-    if gate not in GATES:
-        raise unknown_name("gate", gate, GATES)
+    if gate not in GATE_RULES:
+        raise unknown_name("gate", gate, GATE_RULES)
     if steps < 1 or log_every < 1:
         raise ArchtoolsError(f"steps and log_every must be >= 1, got {steps}, {log_every}")
     rng = np.random.default_rng(seed)
@@ -155,7 +129,8 @@ def synth_frames(
     cf = sc.candidate_flops / GFLOP
     ff = sc.fusion_flops / GFLOP
     fixed = sc.fixed_flops / GFLOP
-    fn, a0 = GATES[gate]
+    rule, fusion_rule = GATE_RULES[gate], GATE_RULES["softmax"]
+    a0 = INITIAL_ALPHA[gate]
     cost = cf / cf.mean()
     fcost = ff / max(ff.mean(), 1e-12)
     # hidden utilities: a few useful candidates per layer, most of them not
@@ -183,8 +158,8 @@ def synth_frames(
         eps = EPS_START * (EPS_END / EPS_START) ** frac
         lam = 0.1 + 0.9 * frac
         lr = 1e-2 * lr0 + 0.5 * (lr0 - 1e-2 * lr0) * (1 + math.cos(math.pi * frac))
-        w, dw = fn(alpha, eps)
-        p, _ = _softmax(beta, 1.0)
+        w = rule.weights(alpha, None, eps)
+        p = softmax_weights(beta, None, 1.0)
         expected = float((w * cf).sum() + (p * ff).sum() + fixed)
         over = expected > budget
         g = -0.25 * util + (lam * cost if over else 0.0)
@@ -209,8 +184,8 @@ def synth_frames(
                 lr,
             )
             j += 1
-        opt_a.step(alpha, _chain(gate, w, dw, g), lr)
-        opt_b.step(beta, _chain("softmax", p, p, gb), lr)
+        opt_a.step(alpha, rule.vjp(alpha, w, None, eps, g), lr)
+        opt_b.step(beta, fusion_rule.vjp(beta, p, None, 1.0, gb), lr)
     return _long_table(
         np.array(logged), sca[:, 1].astype(np.int64), sca[:, 5], rec_w, rec_a
     ), _scalar_table(sca)

@@ -1,16 +1,11 @@
-"""Gate functions: how raw architecture parameters become the weights a layer multiplies by.
+"""Gate modules: how raw architecture parameters become the weights a layer multiplies by.
 
 One interface, three gates (SPEC section 9), each a :class:`Gate` taking the raw ``alpha``
 (16 x 19), the boolean mask of the candidates the supernet holds, and the gate's sharpness
-``eps`` at the current step; candidates that are not held get weight 0.
-
-- ``polarized`` (FPG-NAS, the paper): ``g(a) = a^2 / (a^2 + eps)``; independent gates, any
-  subset may stay on; discretised by a threshold.
-- ``softmax`` (DARTS): ``softmax(a)`` over the held candidates of a layer; ``eps`` is unused
-  (logged as 1, the softmax temperature); discretised by the argmax.
-- ``sigmoid`` (DNAL): the scaled sigmoid ``sigmoid(a / eps)``, i.e. ``sigmoid(beta * a)`` with
-  the scale ``beta = 1 / eps`` growing over the search as ``eps`` decays; independent gates,
-  discretised by a threshold.
+``eps`` at the current step; candidates that are not held get weight 0. The facts of each kind
+(name, discretisation rule, default eps schedule, whether eps is used) and the formulas, as a
+numpy reference, are :data:`archtools.space.selection.GATE_RULES`; here is the torch formula,
+which a test checks against that reference.
 
 Example:
     >>> import torch
@@ -33,24 +28,40 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from archtools.space.selection import GATE_ALIASES, GATE_SELECTION, Selection, gate_name
+from archtools.space.selection import (
+    GATE_ALIASES,
+    GATE_RULES,
+    GateRule,
+    Selection,
+    gate_name,
+)
 
 
 class Gate(ABC):
     """A gate function ``(alpha, mask, eps) -> weights``.
 
     Attributes:
-        name: registry name.
+        rule: the kind's torch-free facts (:class:`~archtools.space.selection.GateRule`).
+        name: registry name (``rule.name``).
         selection: how a discrete architecture is read off the weights: ``threshold``
             (every weight >= threshold is kept) or ``argmax`` (one per layer).
         uses_eps: whether ``eps`` changes the weights.
         default_eps: (start, end) of the default eps schedule (decaying exponentially).
     """
 
+    rule: ClassVar[GateRule]
     name: ClassVar[str]
     selection: ClassVar[Selection]
-    uses_eps: ClassVar[bool] = True
+    uses_eps: ClassVar[bool]
     default_eps: ClassVar[tuple[float, float]]
+
+    def __init_subclass__(cls, kind: str, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.rule = GATE_RULES[kind]
+        cls.name = cls.rule.name
+        cls.selection = cls.rule.selection
+        cls.uses_eps = cls.rule.uses_eps
+        cls.default_eps = cls.rule.default_eps
 
     @abstractmethod
     def weights(self, alpha: Tensor, mask: Tensor, eps: float) -> Tensor:
@@ -65,12 +76,8 @@ class Gate(ABC):
         return float(eps) if self.uses_eps else 1.0
 
 
-class PolarizedGate(Gate):
+class PolarizedGate(Gate, kind="polarized"):
     """``g(a) = a^2 / (a^2 + eps)`` (the paper's differentiable polarized gate)."""
-
-    name = "polarized"
-    selection = GATE_SELECTION["polarized"]
-    default_eps = (0.1, 1e-3)  # eps starts at 0.1 (paper); the end value is chosen here
 
     def weights(self, alpha: Tensor, mask: Tensor, eps: float) -> Tensor:
         """Polarized gates of the held candidates."""
@@ -78,25 +85,16 @@ class PolarizedGate(Gate):
         return a2 / (a2 + eps) * mask.to(alpha.dtype)
 
 
-class SoftmaxGate(Gate):
+class SoftmaxGate(Gate, kind="softmax"):
     """DARTS: ``softmax(a)`` over each layer's held candidates (the last dimension)."""
-
-    name = "softmax"
-    selection = GATE_SELECTION["softmax"]
-    uses_eps = False
-    default_eps = (1.0, 1.0)
 
     def weights(self, alpha: Tensor, mask: Tensor, eps: float) -> Tensor:
         """Per-row softmax of the held candidates; 0 for the others."""
         return alpha.masked_fill(~mask, float("-inf")).softmax(dim=-1)
 
 
-class ScaledSigmoidGate(Gate):
+class ScaledSigmoidGate(Gate, kind="sigmoid"):
     """DNAL: ``sigmoid(a / eps)``, the sigmoid scaled by ``1 / eps`` (growing as eps decays)."""
-
-    name = "sigmoid"
-    selection = GATE_SELECTION["sigmoid"]
-    default_eps = (1.0, 0.01)  # scale 1 -> 100 over the search (chosen here)
 
     def weights(self, alpha: Tensor, mask: Tensor, eps: float) -> Tensor:
         """Scaled sigmoid gates of the held candidates."""
@@ -105,7 +103,7 @@ class ScaledSigmoidGate(Gate):
 
 GATES: dict[str, type[Gate]] = {g.name: g for g in (PolarizedGate, SoftmaxGate, ScaledSigmoidGate)}
 """Gate classes by name."""
-assert set(GATES) == set(GATE_SELECTION), "gate classes must match archtools.space.selection"
+assert set(GATES) == set(GATE_RULES), "gate classes must match archtools.space.selection"
 __all__ = ["GATES", "GATE_ALIASES", "Gate", "Selection", "gate_name", "get_gate"]
 
 

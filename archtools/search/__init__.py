@@ -1,7 +1,12 @@
-"""The supernet search: gates, schedules, objective, trainer, trace, checkpoints, discretisation.
+"""The supernet search: schedules, objective, config, trainer, trace, checkpoints, discretisation.
 
-Names are loaded on first use (PEP 562), so that ``archtools.nn.supernet`` can import the gate
-functions without pulling in the trainer.
+Names are loaded on first use (PEP 562): the package holds torch-free modules
+(:mod:`~archtools.search.config`, :mod:`~archtools.search.schedules`) beside the torch ones, and
+importing ``archtools.search.config`` runs this file first, so plain imports here would make
+parsing a config (the CLI checks it before any torch work) import torch and the trainer.
+The discretisation function is not among these names: its module has the same name, and a
+package attribute ``discretize`` is that module once anything has imported it; use
+``from archtools.search.discretize import discretize``.
 
 Example:
     >>> from archtools.search import Schedule
@@ -29,7 +34,6 @@ _EXPORTS = {
     "truncate_csv": "trace",
     "save_checkpoint": "checkpoint",
     "load_checkpoint": "checkpoint",
-    "discretize": "discretize",
     "supernet_spec": "discretize",
     "Search": "trainer",
     "SearchResult": "trainer",

@@ -28,9 +28,7 @@ from torch import Tensor, nn
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.fused.layer import apply_live
-
-DEFAULT_PRUNE_THRESHOLD = 0.01
-DEFAULT_PRUNE_PATIENCE = 50
+from archtools.space.selection import DEFAULT_PRUNE_PATIENCE, DEFAULT_PRUNE_THRESHOLD
 
 
 class CandidatePruner:
