@@ -37,12 +37,16 @@ from archtools.data.heatmaps import DEFAULT_SIGMA
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
 from archtools.io import atomic_write_text
-from archtools.search.prune import DEFAULT_PRUNE_PATIENCE, DEFAULT_PRUNE_THRESHOLD
-from archtools.nn.gates import GATES, gate_name
 from archtools.budget.fit import FitMode
 from archtools.search.schedules import DEFAULT_LAMBDA, ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
 from archtools.space.searchspace import SearchSpace
+from archtools.space.selection import (
+    DEFAULT_PRUNE_PATIENCE,
+    DEFAULT_PRUNE_THRESHOLD,
+    gate_name,
+    gate_rule,
+)
 from archtools.space.shapes import propagate
 
 CONFIG_NAME = "config.yaml"
@@ -219,7 +223,7 @@ class SearchConfig(RunConfig):
 
     def resolved(self) -> SearchConfig:
         """A copy with the gate's eps defaults, the budget and the canonical names filled in."""
-        start, end = GATES[self.gate].default_eps
+        start, end = gate_rule(self.gate).default_eps
         space = self.space()
         budget = self.budget_gflops
         if budget is None:
