@@ -21,6 +21,7 @@ import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import nn
@@ -203,3 +204,156 @@ def verify_fma2(height: int, width: int, keypoints: int = DEFAULT_KEYPOINTS) -> 
         rep.checks.append(Check(path, "flops", int(costs.fusion_flops[k]), measured.get(path, 0)))
     rep.checks.append(Check("total", "flops", costs.supernet_flops, measured[""]))
     return rep
+
+
+# ---------------------------------------------------------------------------------------------
+# The real counters: each dialect's tool run on a module, its count as an int (batch 1).
+
+
+@contextmanager
+def _silenced() -> Iterator[None]:
+    """Silence the counters' printing (stdout, stderr, warnings, their loggers)."""
+    import contextlib
+    import io
+    import warnings
+
+    loggers = [logging.getLogger(n) for n in ("fvcore", "DeepSpeed", "deepspeed", "thop")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    sink = io.StringIO()
+    try:
+        with (
+            contextlib.redirect_stdout(sink),
+            contextlib.redirect_stderr(sink),
+            warnings.catch_warnings(),
+        ):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, lv in zip(loggers, levels, strict=True):
+            lg.setLevel(lv)
+
+
+class _Positional(nn.Module):
+    """Calls the wrapped module with its one argument positionally."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, inp: Any) -> Any:
+        """``inner(inp)``."""
+        return self.inner(inp)
+
+
+def _import_calflops() -> Any:
+    """``calflops.flops_counter`` without the package ``__init__`` (which imports transformers)."""
+    import importlib
+    import importlib.util
+    import sys
+    import types
+
+    if "calflops.flops_counter" in sys.modules:
+        return sys.modules["calflops.flops_counter"]
+    spec = importlib.util.find_spec("calflops")
+    if spec is None or not spec.submodule_search_locations:
+        raise ModuleNotFoundError("calflops")
+    if "calflops" not in sys.modules:
+        pkg = types.ModuleType("calflops")
+        pkg.__path__ = list(spec.submodule_search_locations)
+        sys.modules["calflops"] = pkg
+    return importlib.import_module("calflops.flops_counter")
+
+
+def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -> int:
+    """The count of ``module`` on input ``inp`` (one positional argument) by a real counter.
+
+    Args:
+        tool: ``fvcore``, ``torch``, ``torch-train``, ``thop``, ``ptflops-pytorch``,
+            ``ptflops-pytorch-nofunc``, ``ptflops-aten``, ``deepspeed``, ``deepspeed-macs``,
+            ``calflops``, ``torchinfo``.
+        module: the module (its mode is set from ``training`` first).
+        inp: its input, a tensor or a list of tensors (the fusion).
+        training: run in training mode (for the tools that honour it).
+
+    Returns:
+        The tool's count as an int.
+    """
+    module.train(training)
+    grad = torch.enable_grad() if tool == "torch-train" else torch.no_grad()
+    with _silenced(), grad:
+        if tool == "fvcore":
+            from fvcore.nn import FlopCountAnalysis
+
+            fca = FlopCountAnalysis(module, (inp,))
+            fca.unsupported_ops_warnings(False)
+            fca.uncalled_modules_warnings(False)
+            fca.tracer_warnings("none")
+            return int(fca.total())
+        if tool in ("torch", "torch-train"):
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as fcm:
+                out = module(inp)
+                if tool == "torch-train":
+                    out.sum().backward()
+            return int(fcm.get_total_flops())
+        if tool == "thop":
+            import thop
+
+            macs, _ = thop.profile(module, inputs=(inp,), verbose=False)
+            module.train(training)
+            return int(macs)
+        if tool.startswith("ptflops"):
+            from ptflops import get_model_complexity_info
+
+            # ptflops' module hooks read their input positionally; a keyword-called wrapper
+            # passes it on positionally (the wrapper itself is of no counted type)
+            macs, _ = get_model_complexity_info(
+                _Positional(module),
+                (1,),
+                print_per_layer_stat=False,
+                as_strings=False,
+                input_constructor=lambda _: {"inp": inp},
+                backend="aten" if tool == "ptflops-aten" else "pytorch",
+                backend_specific_config={"count_functional": tool != "ptflops-pytorch-nofunc"},
+            )
+            module.train(training)
+            if macs is None:
+                raise RuntimeError(f"{tool} failed on {type(module).__name__}")
+            return int(macs)
+        if tool in ("deepspeed", "deepspeed-macs") and training:
+            # get_model_profile puts the model in eval mode; the training-time profiler does not
+            from deepspeed.profiling.flops_profiler import FlopsProfiler
+
+            prof = FlopsProfiler(module)
+            prof.start_profile()
+            module(inp)
+            flops, macs = prof.get_total_flops(), prof.get_total_macs()
+            prof.end_profile()
+            return int(macs if tool == "deepspeed-macs" else flops)
+        if tool in ("deepspeed", "deepspeed-macs"):
+            from deepspeed.profiling.flops_profiler import get_model_profile
+
+            flops, macs, _ = get_model_profile(
+                module, args=[inp], print_profile=False, detailed=False, as_string=False
+            )
+            return int(macs if tool == "deepspeed-macs" else flops)
+        if tool == "calflops":
+            cf = _import_calflops()
+            flops, _, _ = cf.calculate_flops(
+                module,
+                args=[inp],
+                print_results=False,
+                print_detailed=False,
+                output_as_string=False,
+            )
+            module.train(training)
+            return int(flops)
+        if tool == "torchinfo":
+            from torchinfo import summary
+
+            st = summary(module, input_data=[inp], verbose=0, mode="train" if training else "eval")
+            return int(st.total_mult_adds)
+    raise ValueError(f"unknown tool {tool!r}")

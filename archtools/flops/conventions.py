@@ -1,89 +1,62 @@
 """FLOPs conventions: named rules that turn an :class:`~archtools.flops.ops.Op` into FLOPs.
 
-* ``fvcore`` (default): fvcore's default op handles, one multiply-add = one FLOP; batch norm 2
-  per element (eval, affine), adaptive average pooling 1 per input element, bilinear
-  upsampling 4 per output element; activations and element-wise ops 0.
-* ``fma2``: 2 per multiply-add, convolutions and linear layers only, as
-  ``torch.utils.flop_counter.FlopCounterMode`` counts its forward pass.
-
-Every result carries the name of the convention it was computed under; conventions are never
-mixed silently.
+The dialects themselves (fvcore, the default; torch, thop, ptflops, deepspeed, calflops,
+torchinfo, macs, ...) are defined in :mod:`archtools.flops.dialects`; this module is the
+registry every count goes through. Every result carries the name of the convention it was
+computed under; conventions are never mixed silently. ``fma2`` is kept as an alias of
+``torch``.
 
 Example:
     >>> from archtools.flops.ops import conv2d
     >>> op = conv2d("c", 4, 8, 1, (2, 2))
     >>> get_convention("fvcore").flops(op), get_convention("fma2").flops(op)
     (128, 256)
+    >>> get_convention("fma2").name, get_convention("fma2").alias_of
+    ('fma2', 'torch')
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import replace
 
 from archtools.errors import unknown_name
-from archtools.flops.ops import Op, OpKind
+from archtools.flops.dialects import ALIASES, DIALECTS, Convention, KnownBug, Rule
 
-Rule = Callable[[Op], int]
+CONVENTIONS: dict[str, Convention] = dict(DIALECTS)
+"""Every convention by name (aliases not included: see :data:`ALIASES`)."""
 
-
-def _zero(op: Op) -> int:
-    return 0
-
-
-@dataclass(frozen=True)
-class Convention:
-    """A named FLOPs convention: a rule per op kind (kinds without a rule count 0)."""
-
-    name: str
-    description: str
-    rules: Mapping[OpKind, Rule]
-
-    def flops(self, op: Op) -> int:
-        """FLOPs of one op under this convention."""
-        return self.rules.get(op.kind, _zero)(op)
-
-    def counts(self, kind: OpKind) -> bool:
-        """True when ops of ``kind`` can contribute FLOPs under this convention."""
-        return kind in self.rules
-
-
-FVCORE = Convention(
-    "fvcore",
-    "fvcore FlopCountAnalysis default handles: 1 per multiply-add (conv, linear), batch norm "
-    "2/element (eval, affine), adaptive avg pool 1/input element, bilinear upsample "
-    "4/output element, element-wise ops and activations 0",
-    {
-        OpKind.conv: lambda op: op.macs,
-        OpKind.linear: lambda op: op.macs,
-        OpKind.batchnorm: lambda op: 2 * op.elems,
-        OpKind.adaptive_avg_pool: lambda op: op.elems,
-        OpKind.upsample_bilinear: lambda op: 4 * op.elems,
-    },
-)
-
-FMA2 = Convention(
-    "fma2",
-    "2 per multiply-add, convolutions and linear layers only "
-    "(torch.utils.flop_counter.FlopCounterMode, forward)",
-    {
-        OpKind.conv: lambda op: 2 * op.macs,
-        OpKind.linear: lambda op: 2 * op.macs,
-    },
-)
-
-CONVENTIONS: dict[str, Convention] = {c.name: c for c in (FVCORE, FMA2)}
 DEFAULT_CONVENTION = "fvcore"
 
 GFLOP = 10**9
 """FLOPs in one GFLOP (SPEC section 5: "GFLOPs" = 1e9 of the convention's FLOPs)."""
 
+_ALIASED = {a: replace(CONVENTIONS[t], name=a, alias_of=t) for a, t in ALIASES.items()}
+
+
+def convention_names() -> list[str]:
+    """Every accepted name: the conventions, then the aliases."""
+    return [*CONVENTIONS, *ALIASES]
+
 
 def get_convention(name: str | Convention) -> Convention:
-    """Look a convention up by name (a Convention is returned as is)."""
+    """Look a convention up by name or alias (a Convention is returned as is)."""
     if isinstance(name, Convention):
         return name
-    try:
+    if name in CONVENTIONS:
         return CONVENTIONS[name]
-    except KeyError:
-        raise unknown_name("convention", name, CONVENTIONS) from None
+    if name in _ALIASED:
+        return _ALIASED[name]
+    raise unknown_name("convention", name, convention_names())
+
+
+__all__ = [
+    "ALIASES",
+    "CONVENTIONS",
+    "DEFAULT_CONVENTION",
+    "GFLOP",
+    "Convention",
+    "KnownBug",
+    "Rule",
+    "convention_names",
+    "get_convention",
+]

@@ -75,7 +75,7 @@ def se_ops(prefix: str, channels: int, reduced: int, hw: HW) -> list[Op]:
         conv2d(f"{prefix}.reduce", channels, reduced, 1, one, bias=True),
         activation(f"{prefix}.act", reduced, one),
         conv2d(f"{prefix}.expand", reduced, channels, 1, one, bias=True),
-        activation(f"{prefix}.gate", channels, one),
+        activation(f"{prefix}.gate", channels, one, act="sigmoid"),
         elementwise(f"{prefix}.mul", channels, hw),
     ]
 
@@ -142,7 +142,7 @@ def _fusion_common(prefix: str, shapes: NetworkShapes) -> list[Op]:
     for i, (c, hw) in enumerate(shapes.fusion_inputs):
         ops.append(conv2d(f"{prefix}.proj{i}", c, FUSION_CHANNELS, 1, hw, bias=True))
         if i:  # the finest input is not resized
-            ops.append(upsample_bilinear(f"{prefix}.resize{i}", FUSION_CHANNELS, out_hw))
+            ops.append(upsample_bilinear(f"{prefix}.resize{i}", FUSION_CHANNELS, out_hw, in_hw=hw))
     ops += [elementwise(f"{prefix}.sum{i}", FUSION_CHANNELS, out_hw) for i in range(1, 4)]
     return ops
 
@@ -170,7 +170,7 @@ def _fusion_attention(prefix: str, hw: HW) -> list[Op]:
         reduction(f"{prefix}.mean", c, hw),
         reduction(f"{prefix}.max", c, hw),
         conv2d(f"{prefix}.conv", 2, 1, 7, hw, bias=True),
-        activation(f"{prefix}.gate", 1, hw),
+        activation(f"{prefix}.gate", 1, hw, act="sigmoid"),
         elementwise(f"{prefix}.mul", c, hw),
     ]
 
@@ -197,7 +197,7 @@ def stem_ops(shapes: NetworkShapes) -> list[Op]:
     """Stem: 3x3 conv stride 2 (no bias) 3 -> 32, BN, SiLU."""
     hw = shapes.stem_out
     return [
-        conv2d("stem.conv", IN_CHANNELS, STEM_CHANNELS, STEM_KERNEL, hw),
+        conv2d("stem.conv", IN_CHANNELS, STEM_CHANNELS, STEM_KERNEL, hw, input_grad=False),
         batchnorm2d("stem.bn", STEM_CHANNELS, hw),
         activation("stem.act", STEM_CHANNELS, hw),
     ]

@@ -1,16 +1,12 @@
-"""Per-primitive cost records: pure functions of shapes, following fvcore's counting rules.
+"""Per-primitive cost records: pure functions of shapes.
 
-Each primitive returns one :class:`Op` with the raw quantities a convention needs: ``macs``
-(multiply-adds of a convolution or linear layer), ``elems`` (the element count the op's rule is
-stated in) and ``params``. A :class:`~archtools.flops.conventions.Convention` turns an Op into
-FLOPs. The rules, checked against fvcore 0.1.5's ``jit_handles.py`` and by measurement
-(:mod:`archtools.verify`):
-
-* ``aten::_convolution``: ``N * Cout * (Cin / groups) * kh * kw * Hout * Wout``; bias not counted.
-* ``aten::batch_norm`` in eval mode with affine: 2 per input element.
-* ``aten::adaptive_avg_pool2d``: 1 per input element.
-* ``aten::upsample_bilinear2d``: 4 per output element.
-* element-wise ops (add, mul, activations, cat, mean, amax): not handled by fvcore, 0.
+Each primitive returns one :class:`Op` with the raw quantities (``macs``, the multiply-adds of
+a convolution or linear layer; ``elems``, the element count the op's rule is stated in;
+``params``) and the facts every counting dialect reads: bias, groups, batch-norm affine,
+activation kind, module or functional call, upsampling size and input. A
+:class:`~archtools.flops.conventions.Convention` turns an Op into FLOPs
+(:mod:`archtools.flops.dialects` holds the rules; :mod:`archtools.verify` proves each against
+its tool).
 
 Shapes are batch 1. Formulas accept floats in ``macs``-producing arguments only through the
 tables (weights multiply finished per-candidate figures), so all counts here are exact ints.
@@ -44,15 +40,31 @@ class OpKind(str, Enum):
 
 @dataclass(frozen=True)
 class Op:
-    """One primitive op at one place of the network.
+    """One primitive op at one place of the network (batch 1).
+
+    Besides the raw quantities, an op records what any dialect's rule reads (the facts of how
+    :mod:`archtools.nn` computes it), so every dialect is a pure function of the op list.
 
     Attributes:
         path: dotted location, e.g. ``layer3.k5_e3_g3.ghost1.primary.conv``.
         kind: the op kind.
-        macs: multiply-adds (conv and linear; 0 otherwise).
-        elems: the element count the kind's rule is stated in (input elements for batch norm
-            and pooling, output elements for upsampling and element-wise ops).
+        macs: multiply-adds M (conv and linear; 0 otherwise).
+        elems: the element count the kind's rule is stated in (output elements of a conv,
+            input elements for batch norm, activations and pooling, output elements for
+            upsampling and element-wise ops, input elements of a reduction).
         params: learnable parameters (conv weight + bias; batch-norm weight + bias).
+        bias: the conv or linear layer adds a bias (B = ``elems`` bias outputs).
+        groups: convolution groups.
+        input_grad: the conv's input requires grad in training (False for the first conv,
+            whose input is the image).
+        affine: batch norm with weight and bias.
+        channels: channels of a batch norm (torchinfo counts per channel).
+        act: activation kind: ``silu`` or ``sigmoid`` (``""`` for other kinds).
+        call: ``module`` (an ``nn.Module`` such as ``nn.SiLU``) or ``functional``
+            (``F.adaptive_avg_pool2d``, ``F.interpolate``, tensor operators).
+        sized: an upsampling called with ``size=`` (False: ``scale_factor=``).
+        out_hw: spatial output size (upsampling).
+        in_elems: input elements (upsampling).
     """
 
     path: str
@@ -60,6 +72,21 @@ class Op:
     macs: int = 0
     elems: int = 0
     params: int = 0
+    bias: bool = False
+    groups: int = 1
+    input_grad: bool = True
+    affine: bool = True
+    channels: int = 0
+    act: str = ""
+    call: str = "module"
+    sized: bool = True
+    out_hw: tuple[int, int] = (0, 0)
+    in_elems: int = 0
+
+    @property
+    def bias_outputs(self) -> int:
+        """B: the bias additions of a conv or linear layer (its output elements when biased)."""
+        return self.elems if self.bias else 0
 
 
 def _numel(c: int, hw: tuple[int, int]) -> int:
@@ -75,8 +102,9 @@ def conv2d(
     *,
     groups: int = 1,
     bias: bool = False,
+    input_grad: bool = True,
 ) -> Op:
-    """A 2-D convolution (square kernel) producing ``cout`` x ``out_hw``."""
+    """A 2-D convolution (square kernel, ``nn.Conv2d``) producing ``cout`` x ``out_hw``."""
     weight = cout * (cin // groups) * kernel * kernel
     return Op(
         path,
@@ -84,34 +112,59 @@ def conv2d(
         macs=weight * out_hw[0] * out_hw[1],
         elems=_numel(cout, out_hw),
         params=weight + (cout if bias else 0),
+        bias=bias,
+        groups=groups,
+        input_grad=input_grad,
     )
 
 
-def batchnorm2d(path: str, channels: int, hw: tuple[int, int]) -> Op:
-    """Batch norm with affine parameters on ``channels`` x ``hw`` (eval mode)."""
-    return Op(path, OpKind.batchnorm, elems=_numel(channels, hw), params=2 * channels)
+def batchnorm2d(path: str, channels: int, hw: tuple[int, int], *, affine: bool = True) -> Op:
+    """``nn.BatchNorm2d`` on ``channels`` x ``hw`` (the mode is the count's, not the op's)."""
+    return Op(
+        path,
+        OpKind.batchnorm,
+        elems=_numel(channels, hw),
+        params=2 * channels if affine else 0,
+        affine=affine,
+        channels=channels,
+    )
 
 
 def adaptive_avg_pool(path: str, channels: int, in_hw: tuple[int, int]) -> Op:
-    """Global average pooling (``adaptive_avg_pool2d`` to 1 x 1) of ``channels`` x ``in_hw``."""
-    return Op(path, OpKind.adaptive_avg_pool, elems=_numel(channels, in_hw))
+    """``F.adaptive_avg_pool2d(x, 1)`` (functional) of ``channels`` x ``in_hw``."""
+    return Op(path, OpKind.adaptive_avg_pool, elems=_numel(channels, in_hw), call="functional")
 
 
-def upsample_bilinear(path: str, channels: int, out_hw: tuple[int, int]) -> Op:
-    """Bilinear resize to ``channels`` x ``out_hw``."""
-    return Op(path, OpKind.upsample_bilinear, elems=_numel(channels, out_hw))
+def upsample_bilinear(
+    path: str,
+    channels: int,
+    out_hw: tuple[int, int],
+    *,
+    in_hw: tuple[int, int] = (0, 0),
+    sized: bool = True,
+) -> Op:
+    """``F.interpolate(..., mode="bilinear")`` from ``in_hw`` to ``channels`` x ``out_hw``."""
+    return Op(
+        path,
+        OpKind.upsample_bilinear,
+        elems=_numel(channels, out_hw),
+        call="functional",
+        sized=sized,
+        out_hw=out_hw,
+        in_elems=_numel(channels, in_hw),
+    )
 
 
-def activation(path: str, channels: int, hw: tuple[int, int]) -> Op:
-    """An activation (SiLU, sigmoid) on ``channels`` x ``hw``."""
-    return Op(path, OpKind.activation, elems=_numel(channels, hw))
+def activation(path: str, channels: int, hw: tuple[int, int], act: str = "silu") -> Op:
+    """An activation module (``nn.SiLU`` or ``nn.Sigmoid``) on ``channels`` x ``hw``."""
+    return Op(path, OpKind.activation, elems=_numel(channels, hw), act=act)
 
 
 def elementwise(path: str, channels: int, hw: tuple[int, int]) -> Op:
-    """An element-wise binary op (add, mul) with output ``channels`` x ``hw``."""
-    return Op(path, OpKind.elementwise, elems=_numel(channels, hw))
+    """An element-wise binary operator (``+``, ``*``) with output ``channels`` x ``hw``."""
+    return Op(path, OpKind.elementwise, elems=_numel(channels, hw), call="functional")
 
 
 def reduction(path: str, channels: int, hw: tuple[int, int]) -> Op:
-    """A reduction over channels (mean, amax) of ``channels`` x ``hw`` input elements."""
-    return Op(path, OpKind.reduction, elems=_numel(channels, hw))
+    """A reduction over channels (``torch.mean``, ``torch.amax``) of ``channels`` x ``hw``."""
+    return Op(path, OpKind.reduction, elems=_numel(channels, hw), call="functional")

@@ -46,8 +46,8 @@ if TYPE_CHECKING:
 DEFAULT_KEYPOINTS = PRESETS[DEFAULT_PRESET].keypoints
 
 
-def _sum(ops: list[Op], conv: Convention) -> tuple[int, int]:
-    return sum(conv.flops(o) for o in ops), sum(o.params for o in ops)
+def _sum(ops: list[Op], conv: Convention, training: bool) -> tuple[int, int]:
+    return sum(conv.flops(o, training) for o in ops), sum(o.params for o in ops)
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,7 @@ class SpaceCosts:
         candidate_flops, candidate_params: (16, 19) int64, layer x candidate (canonical order).
         fusion_flops, fusion_params: (4,) int64, in FUSION_NAMES order.
         stem_flops, stem_params, head_flops, head_params: the fixed parts.
+        training: counted in training mode (for the conventions whose tool honours it).
     """
 
     height: int
@@ -77,6 +78,7 @@ class SpaceCosts:
     stem_params: int
     head_flops: int
     head_params: int
+    training: bool = False
 
     @property
     def fixed_flops(self) -> int:
@@ -146,7 +148,9 @@ class SpaceCosts:
 
 
 @lru_cache(maxsize=64)
-def _space_costs(height: int, width: int, keypoints: int, convention: str) -> SpaceCosts:
+def _space_costs(
+    height: int, width: int, keypoints: int, convention: str, training: bool = False
+) -> SpaceCosts:
     conv = get_convention(convention)
     shapes = propagate(height, width)
     cf = np.zeros((NUM_LAYERS, NUM_CANDIDATES), dtype=np.int64)
@@ -154,17 +158,19 @@ def _space_costs(height: int, width: int, keypoints: int, convention: str) -> Sp
     for ls in shapes.layers:
         for j in range(NUM_CANDIDATES):
             cf[ls.layer.index, j], cp[ls.layer.index, j] = _sum(
-                candidate_ops(ls.layer, j, ls.in_hw, ls.out_hw), conv
+                candidate_ops(ls.layer, j, ls.in_hw, ls.out_hw), conv, training
             )
     ff = np.zeros(NUM_FUSIONS, dtype=np.int64)
     fp = np.zeros_like(ff)
     for k in range(NUM_FUSIONS):
-        ff[k], fp[k] = _sum(fusion_ops(k, shapes), conv)
-    sf, sp = _sum(stem_ops(shapes), conv)
-    hf, hp = _sum(head_ops(shapes, keypoints), conv)
+        ff[k], fp[k] = _sum(fusion_ops(k, shapes), conv, training)
+    sf, sp = _sum(stem_ops(shapes), conv, training)
+    hf, hp = _sum(head_ops(shapes, keypoints), conv, training)
     for arr in (cf, cp, ff, fp):
         arr.setflags(write=False)
-    return SpaceCosts(height, width, keypoints, conv.name, shapes, cf, cp, ff, fp, sf, sp, hf, hp)
+    return SpaceCosts(
+        height, width, keypoints, conv.name, shapes, cf, cp, ff, fp, sf, sp, hf, hp, training
+    )
 
 
 def space_costs(
@@ -172,9 +178,14 @@ def space_costs(
     width: int,
     keypoints: int = DEFAULT_KEYPOINTS,
     convention: str | Convention = DEFAULT_CONVENTION,
+    training: bool = False,
 ) -> SpaceCosts:
-    """The cost table of the whole space at ``height`` x ``width`` (cached; arrays read-only)."""
-    return _space_costs(height, width, keypoints, get_convention(convention).name)
+    """The cost table of the whole space at ``height`` x ``width`` (cached; arrays read-only).
+
+    ``training`` counts training mode (batch norm in training under the conventions whose
+    tool honours the mode; the others count as their tool does).
+    """
+    return _space_costs(height, width, keypoints, get_convention(convention).name, training)
 
 
 def _like(ref: Any, table: np.ndarray) -> Any:
@@ -289,7 +300,7 @@ class ArchCost:
         conv = get_convention(self.convention)
         out: dict[str, int] = defaultdict(int)
         for o in self.ops:
-            out[o.kind.value] += conv.flops(o)
+            out[o.kind.value] += conv.flops(o, self.costs.training)
         return dict(out)
 
     def uncounted_ops(self) -> dict[str, int]:
@@ -308,9 +319,10 @@ def arch_cost(
     width: int,
     keypoints: int = DEFAULT_KEYPOINTS,
     convention: str | Convention = DEFAULT_CONVENTION,
+    training: bool = False,
 ) -> ArchCost:
     """The cost of a discrete architecture, with every op listed by path."""
-    costs = space_costs(height, width, keypoints, convention)
+    costs = space_costs(height, width, keypoints, convention, training)
     conv = get_convention(costs.convention)
     shapes = costs.shapes
     ops: list[Op] = stem_ops(shapes)
@@ -321,5 +333,5 @@ def arch_cost(
         ops += layer_sum_ops(LAYERS[ls.layer.index], len(names), ls.out_hw)
     ops += fusion_ops(arch.fusion, shapes)
     ops += head_ops(shapes, keypoints)
-    by_path = {o.path: conv.flops(o) for o in ops}
+    by_path = {o.path: conv.flops(o, training) for o in ops}
     return ArchCost(arch, costs, tuple(ops), by_path)
