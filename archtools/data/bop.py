@@ -230,6 +230,11 @@ class BopDataset(SampleSequence):
     def __len__(self) -> int:
         return len(self._instances)
 
+    def source(self, index: int) -> str:
+        """Where instance ``index`` is annotated: the ``scene_gt.json`` entry and its image."""
+        inst = self._instances[index]
+        return f"{inst.where} ({inst.image_path})"
+
     def _sample(self, index: int) -> Sample:
         inst = self._instances[index]
         model = self.objects[inst.obj_id]

@@ -36,8 +36,8 @@ from archtools.data.sample import Sample
 from archtools.data.speedplus import CAMERA_NAME, KEYPOINTS_NAME, SPEED_KEYS
 from archtools.data.synthetic import SyntheticDataset, make_object
 from archtools.errors import ArchtoolsError
-from archtools.io import atomic_write_text
 from archtools.geometry import project, rotation_to_quat
+from archtools.io import atomic_write_text
 
 MM = 1000.0
 """BOP stores millimetres; the synthetic data set is in metres."""
@@ -107,8 +107,12 @@ def export_speedplus(
     root: str | os.PathLike[str],
     split: str = "validation",
     dist_coeffs: np.ndarray | None = None,
+    first_image: int = 1,
 ) -> Path:
     """Write ``dataset`` in the SPEED+ layout under ``root``; returns ``root``.
+
+    Images are named ``img{first_image:06d}.png`` on (export a second split with a later
+    ``first_image``: SPEED+ keeps every split's images in one ``images/`` folder).
 
     With ``dist_coeffs`` the camera file carries them; the images are the undistorted renders
     either way (a reader test then sees the distortion only in the keypoints).
@@ -129,7 +133,7 @@ def export_speedplus(
     labels = []
     for i, s in enumerate(samples):
         assert s.R is not None and s.t is not None
-        name = f"img{i + 1:06d}.png"
+        name = f"img{i + first_image:06d}.png"
         _write_png(out / "synthetic" / "images" / name, s.image)
         labels.append(
             {

@@ -115,6 +115,11 @@ class FolderDataset(SampleSequence):
     def __len__(self) -> int:
         return len(self._entries)
 
+    def source(self, index: int) -> str:
+        """Where image ``index`` is annotated: the JSON entry and the image file."""
+        e = self._entries[index]
+        return f"{e.where} ({e.file})"
+
     def _sample(self, index: int) -> Sample:
         e = self._entries[index]
         image = read_image_rgb(e.file, e.where)

@@ -78,7 +78,8 @@ def read_keypoints_3d(path: str | os.PathLike[str]) -> np.ndarray:
     return kp
 
 
-def _split_json(root: Path, split: str) -> Path:
+def split_json(root: Path, split: str) -> Path:
+    """The label file of ``split``: ``ROOT/SPLIT.json`` or ``ROOT/synthetic/SPLIT.json``."""
     for cand in (root / f"{split}.json", root / "synthetic" / f"{split}.json"):
         if cand.is_file():
             return cand
@@ -128,7 +129,7 @@ class SpeedPlusDataset(SampleSequence):
             if kp3.ndim != 2 or kp3.shape[1] != 3 or len(kp3) < 4 or not np.isfinite(kp3).all():
                 raise ArchtoolsError(f"keypoints_3d must be finite (K >= 4, 3), got {kp3.shape}")
         self.object = ObjectModel(OBJECT_ID, kp3, kp3, model_diameter(kp3), symmetric=False)
-        self.split_file = _split_json(self.root, split)
+        self.split_file = split_json(self.root, split)
         images = self.split_file.parent / "images"
         doc = load_json(self.split_file, "SPEED+ label file").root
         entries = []
@@ -147,6 +148,11 @@ class SpeedPlusDataset(SampleSequence):
 
     def __len__(self) -> int:
         return len(self._entries)
+
+    def source(self, index: int) -> str:
+        """Where image ``index`` is annotated: the label file's entry and the image file."""
+        e = self._entries[index]
+        return f"{e.where} ({e.image_path})"
 
     def _sample(self, index: int) -> Sample:
         e = self._entries[index]

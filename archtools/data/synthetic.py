@@ -43,8 +43,8 @@ from archtools.data.jsonutil import load_json
 from archtools.data.models import ObjectModel, model_diameter, select_keypoints
 from archtools.data.sample import Sample, SampleSequence
 from archtools.errors import ArchtoolsError
-from archtools.io import atomic_write_text
 from archtools.geometry import inside_image, project, quat_to_rotation, transform
+from archtools.io import atomic_write_text
 from archtools.space.macro import check_resolution
 
 SYNTHETIC_FORMAT = "archtools.synthetic/1"

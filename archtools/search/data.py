@@ -1,14 +1,20 @@
 """Train and validation splits for the trainers, and a stateless, seeded batch order.
 
-The data are ``archtools.data`` sets wrapped for torch (:mod:`archtools.data.torchdata`): the
-synthetic scenes (the default; train = scenes ``0 .. train_size - 1``, validation = the next
-``val_size`` scenes of the same object) or a folder of images with a keypoints JSON (split by a
-seeded shuffle, ``val_fraction`` held out).
+The data are those of the config's ``data`` block (:mod:`archtools.data.options`): the synthetic
+scenes made in memory (the default), a folder with ``keypoints.json``, a BOP data set (LINEMOD)
+or SPEED+, split as :func:`archtools.data.splits.open_splits` says. Each split is a
+:class:`CachedSplit`: its items checked and their uint8 images cached when made
+(:class:`archtools.data.loader.SplitItems`), the training split augmented, batches made ahead
+by a ``DataLoader`` with ``data.num_workers`` processes.
 
 :class:`BatchOrder` gives the batch of every global step as a pure function of (seed, step,
-rank, world size): epoch ``e`` shuffles the split with a generator seeded by ``(seed, e)``,
-step ``s`` takes the ``s``-th slice of it, each rank its own part. A resumed run thus sees the
-very batches it would have seen, and no sampler state needs checkpointing.
+rank, world size): each rank owns a fixed shard of the split (items ``rank, rank + world,
+...``), epoch ``e`` shuffles that shard with a generator seeded by ``(seed, e)``, step ``s``
+takes the ``s``-th slice of it. The augmentation of an item is a pure function of (seed, step,
+rank, index) too. A resumed run thus sees the very batches and images it would have seen, and
+no sampler state needs checkpointing. :meth:`BatchOrder.indices` returns a list that also
+carries its step and order, which is how :meth:`CachedSplit.batch` knows what to prefetch and
+how to augment.
 
 Example:
     >>> order = BatchOrder(n=10, batch_size=2, seed=0)
@@ -26,16 +32,22 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
-from torch.utils.data import Dataset
 
+from archtools.data.loader import SplitItems, StepLoader, collate, shard_indices, to_device
+from archtools.data.options import DataConfig
 from archtools.errors import ArchtoolsError
 
 if TYPE_CHECKING:
     from archtools.search.config import RunConfig
 
 Item = tuple[Tensor, Tensor, dict[str, Any]]
-CACHE_BYTES = 2 * 1024**3
-"""Splits whose images take at most this much memory are kept in memory once made."""
+
+
+class StepIndices(list[int]):
+    """The item indices of one step's batch, with the step and the order that made them."""
+
+    step: int
+    order: BatchOrder
 
 
 @dataclass(frozen=True)
@@ -64,114 +76,126 @@ class BatchOrder:
             )
 
     @property
+    def shard(self) -> range:
+        """The items of this rank (:func:`archtools.data.loader.shard_indices`)."""
+        return shard_indices(self.n, self.rank, self.world)
+
+    @property
     def steps_per_epoch(self) -> int:
-        """Full steps in one pass (the remainder of a pass is dropped)."""
-        return self.n // (self.batch_size * self.world)
+        """Full steps in one pass over a shard (the remainder of a pass is dropped)."""
+        return (self.n // self.world) // self.batch_size
 
     def epoch_of(self, step: int) -> int:
         """0-based epoch of a 1-based step."""
         return (step - 1) // self.steps_per_epoch
 
-    def indices(self, step: int) -> list[int]:
+    def indices(self, step: int) -> StepIndices:
         """Item indices of this rank's batch at a 1-based step."""
         epoch, pos = divmod(step - 1, self.steps_per_epoch)
+        shard = self.shard
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
-        perm = torch.randperm(self.n, generator=gen)
-        start = (pos * self.world + self.rank) * self.batch_size
-        return [int(i) for i in perm[start : start + self.batch_size]]
+        perm = torch.randperm(len(shard), generator=gen)
+        start = pos * self.batch_size
+        out = StepIndices(shard[int(i)] for i in perm[start : start + self.batch_size])
+        out.step, out.order = step, self
+        return out
 
 
 class CachedSplit:
-    """A subset of a dataset whose items are kept in memory once made.
+    """One split for a trainer: checked items, cached images, batches on the device.
 
     Args:
-        dataset: the torch dataset of ``(image, heatmaps, meta)`` items.
-        indices: the items of the split, in the dataset.
-        cache: keep made items in memory.
+        items: the split's items (:class:`~archtools.data.loader.SplitItems`).
+        num_workers: DataLoader workers making the batches of consecutive steps ahead
+            (0: made on demand in this process).
+        pin_memory: pin batches (copies to CUDA then overlap with compute).
+        persistent_workers: keep the workers alive between restarts.
     """
 
-    def __init__(self, dataset: Dataset, indices: Sequence[int], cache: bool = True) -> None:
-        self.dataset = dataset
-        self.indices = list(indices)
-        self.cache = cache
-        self._items: dict[int, Item] = {}
+    def __init__(
+        self,
+        items: SplitItems,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        persistent_workers: bool = True,
+    ) -> None:
+        self.items = items
+        self.num_workers, self.pin_memory = num_workers, pin_memory
+        self.persistent_workers = persistent_workers
+        self._loader: StepLoader | None = None
 
     def __len__(self) -> int:
-        return len(self.indices)
+        return len(self.items)
 
     def item(self, i: int) -> Item:
-        """The ``i``-th item of the split."""
-        if i in self._items:
-            return self._items[i]
-        it: Item = self.dataset[self.indices[i]]
-        if self.cache:
-            self._items[i] = it
-        return it
+        """Item ``i`` unaugmented: (image (3, H, W) normalised, heatmaps, ``{"weights"}``)."""
+        x, y, w = to_device(collate([self.items[i]]), torch.device("cpu"))
+        return x[0], y[0], {"index": i, "weights": w[0]}
+
+    def report(self) -> dict[str, Any]:
+        """What the data check found (sizes, cache, skipped items) for ``run.json``."""
+        return self.items.report()
 
     def batch(self, idx: Sequence[int], device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-        """(images (B, 3, H, W), heatmaps (B, K, h, w), keypoint weights (B, K)) on ``device``."""
-        items = [self.item(i) for i in idx]
-        x = torch.stack([it[0] for it in items]).to(device)
-        y = torch.stack([it[1] for it in items]).to(device)
-        w = torch.stack([it[2]["weights"] for it in items]).to(device)
-        return x, y, w
+        """(images (B, 3, H, W), heatmaps (B, K, h, w), keypoint weights (B, K)) on ``device``.
+
+        ``idx`` from :meth:`BatchOrder.indices` is made ahead by the workers (and augmented
+        when the split is); a plain list is read here, unaugmented.
+        """
+        step = getattr(idx, "step", None)
+        order = getattr(idx, "order", None)
+        if step is None or order is None:
+            return to_device(collate([self.items[int(i)] for i in idx]), device)
+        if self.num_workers == 0:
+            rank = order.rank
+            batch = collate([self.items[(int(i), step, rank)] for i in idx])
+        else:
+            if self._loader is None or self._loader.sampler.order is not order:
+                self._loader = StepLoader(
+                    self.items, order, self.num_workers, self.pin_memory,
+                    self.persistent_workers,
+                )  # fmt: skip
+            batch = self._loader.get(step)
+            if batch[0].tolist() != list(idx):
+                raise ArchtoolsError(f"the loader made the batch of another step than {step}")
+        return to_device(batch, device, non_blocking=self.pin_memory)
 
 
-def make_splits(
-    data: str,
-    height: int,
-    width: int,
-    keypoints: int,
-    *,
-    train_size: int,
-    val_size: int,
-    val_fraction: float,
-    data_seed: int,
-    sigma: float,
-) -> tuple[CachedSplit, CachedSplit]:
-    """The train and validation splits of ``data`` (``"synthetic"`` or a folder path).
-
-    Raises:
-        ArchtoolsError: a folder that is not a data set, or whose K differs from ``keypoints``.
-    """
-    from archtools.data.torchdata import KeypointHeatmaps, SyntheticKeypoints
-
-    if data == "synthetic":
-        cache = (train_size + val_size) * 4 * 3 * height * width <= CACHE_BYTES
-        ds: Dataset = SyntheticKeypoints(
-            train_size + val_size, height, width, keypoints=keypoints, seed=data_seed, sigma=sigma
-        )
-        return CachedSplit(ds, range(train_size), cache), CachedSplit(
-            ds, range(train_size, train_size + val_size), cache
-        )
-    from archtools.data.folder import FolderDataset
-
-    folder = FolderDataset(data, height=height, width=width)
-    if folder.keypoints != keypoints:
-        raise ArchtoolsError(
-            f"the data set has {folder.keypoints} keypoints, the config {keypoints}",
-            where="keypoints",
-        )
-    n = len(folder)
-    n_val = max(1, round(n * val_fraction))
-    if n - n_val < 1:
-        raise ArchtoolsError(f"a folder of {n} images cannot be split", where=str(data))
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(data_seed)).tolist()
-    ds = KeypointHeatmaps(folder, sigma=sigma)
-    cache = n * 4 * 3 * height * width <= CACHE_BYTES
-    return CachedSplit(ds, perm[n_val:], cache), CachedSplit(ds, perm[:n_val], cache)
+def _rank_world() -> tuple[int, int]:
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
 
 
 def config_splits(cfg: RunConfig) -> tuple[CachedSplit, CachedSplit]:
-    """:func:`make_splits` with the data keys of a search or training config."""
-    return make_splits(
-        cfg.data,
-        cfg.height,
-        cfg.width,
-        cfg.keypoints,
-        train_size=cfg.train_size,
-        val_size=cfg.val_size,
-        val_fraction=cfg.val_fraction,
+    """The train and validation splits of a search or training config (its ``data`` block).
+
+    Raises:
+        ArchtoolsError: data that cannot be read, or a bad item with ``on_error: stop``.
+    """
+    from archtools.data.splits import open_splits
+
+    data: Any = cfg.data
+    opts = data if isinstance(data, DataConfig) else DataConfig.model_validate(data)
+    sp = open_splits(
+        opts, height=cfg.height, width=cfg.width, keypoints=cfg.keypoints,
+        train_size=cfg.train_size, val_size=cfg.val_size, val_fraction=cfg.val_fraction,
         data_seed=cfg.data_seed,
-        sigma=cfg.heatmap_sigma,
-    )
+    )  # fmt: skip
+    rank, world = _rank_world()
+    cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
+    pin = cuda if opts.pin_memory is None else opts.pin_memory
+    total = len(sp.train) + len(sp.val)
+    out = []
+    for seq, aug in ((sp.train, opts.augment_on()), (sp.val, False)):
+        items = SplitItems(
+            seq, height=cfg.height, width=cfg.width, keypoints=cfg.keypoints,
+            sigma=cfg.heatmap_sigma, augment=opts.augment if aug else None,
+            gap=opts.domain_gap_on(), seed=cfg.seed,
+            shard=shard_indices(len(seq), rank, world), on_error=opts.on_error,
+            cache_bytes=opts.cache_mb * 2**20 * len(seq) // max(1, total),
+            num_workers=opts.num_workers,
+        )  # fmt: skip
+        out.append(CachedSplit(items, opts.num_workers, pin, opts.persistent_workers))
+    return out[0], out[1]
