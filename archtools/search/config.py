@@ -34,6 +34,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from archtools.data.heatmaps import DEFAULT_SIGMA
+from archtools.data.options import RUNTIME_DATA_KEYS, DataConfig, as_block, merge_blocks
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
 from archtools.io import atomic_write_text
@@ -67,7 +68,11 @@ class RunConfig(BaseModel):
     height: int = Field(64, ge=MIN_SIZE, le=MAX_SIZE, strict=True)
     width: int = Field(64, ge=MIN_SIZE, le=MAX_SIZE, strict=True)
     keypoints: int = Field(9, ge=1, strict=True)
-    data: str = Field("synthetic", description="'synthetic' or a folder (images + keypoints.json)")
+    data: DataConfig = Field(
+        default_factory=DataConfig,
+        description="the data block (archtools.data.options: dir, layout, object, split, "
+        "subset, augment, on_error, num_workers, ...); a string: 'synthetic' or a folder",
+    )
     train_size: int = Field(64, ge=1, description="synthetic scenes in the train split")
     val_size: int = Field(32, ge=1, description="synthetic scenes in the validation split")
     val_fraction: float = Field(0.25, gt=0, lt=1, description="folder data: share held out")
@@ -285,6 +290,8 @@ def _build(
     if "resolution" in over:
         data.pop("height", None)
         data.pop("width", None)
+    if isinstance(over.get("data"), dict) and isinstance(as_block(data.get("data")), dict):
+        over = {**over, "data": merge_blocks(as_block(data["data"]), over["data"])}  # per key
     data.update(over)
     try:
         cfg = model(**data)
@@ -370,11 +377,16 @@ def parse_set_options(items: list[str] | None) -> dict[str, Any]:
         if not sep or not key.strip():
             raise ArchtoolsError(f"expected KEY=VALUE, got {item!r}", where="--set")
         try:
-            out[key.strip()] = yaml.safe_load(value)
+            parsed = yaml.safe_load(value)
         except yaml.YAMLError:
             raise ArchtoolsError(
                 f"cannot parse the value of {key.strip()!r}", where="--set"
             ) from None
+        *outer, last = key.strip().split(".")  # data.augment.rotate=0: a key of a block
+        nested: dict[str, Any] = {last: parsed}
+        for part in reversed(outer):
+            nested = {part: nested}
+        out = merge_blocks(out, nested)
     return out
 
 
@@ -390,6 +402,8 @@ def check_resume_config(saved: RunConfig, given: RunConfig) -> None:
         ArchtoolsError: naming the first key that differs.
     """
     a, b = saved.to_dict(), given.to_dict()
+    for d in (a, b):  # the data block's worker and cache keys change speed, not the batches
+        d["data"] = {k: v for k, v in d["data"].items() if k not in RUNTIME_DATA_KEYS}
     for key in a:
         if key not in RESUMABLE_KEYS and a[key] != b[key]:
             raise ArchtoolsError(
