@@ -54,6 +54,7 @@ def sample_specs_under_budget(
     keypoints: int,
     budget_flops: float,
     min_flops: float | None = None,
+    convention: str = "fvcore",
 ) -> list[ArchSpec]:
     """``n`` specs drawn uniformly among the architectures within a FLOPs budget.
 
@@ -66,7 +67,9 @@ def sample_specs_under_budget(
 
     if n < 0 or seed < 0:
         raise ArchtoolsError(f"n and seed must be >= 0, got {n}, {seed}")
-    sampler = BudgetSampler(None, budget_flops, height, width, keypoints, min_flops)
+    sampler = BudgetSampler(
+        None, budget_flops, height, width, keypoints, min_flops, convention=convention
+    )
     out = []
     for i in range(n):
         s = sampler.sample(1, np.random.default_rng([seed, i]))
@@ -96,6 +99,7 @@ def count_output(
     width: int,
     keypoints: int,
     rel_width: float,
+    convention: str = "fvcore",
 ) -> Output:
     """The ``archtools space count`` output."""
     from archtools.budget import count_under_budget
@@ -107,7 +111,14 @@ def count_output(
             f"{min_gflops} is above the budget {budget_gflops}", where="--min-gflops"
         )
     c = count_under_budget(
-        None, budget, height, width, keypoints, min_flops=low, rel_width=rel_width
+        None,
+        budget,
+        height,
+        width,
+        keypoints,
+        min_flops=low,
+        rel_width=rel_width,
+        convention=convention,
     )
     window = f"{'' if low is None else f'{gflops(low):g} <= '}FLOPs <= {gflops(budget):g} G"
     summary = [
@@ -176,11 +187,14 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("linemod", "--preset", help=PRESET_HELP),
         resolution: str | None = typer.Option(None, "--resolution", "-r", help=RESOLUTION_HELP),
         rel_width: float = typer.Option(1e-3, "--rel-width", help="Target (upper-lower)/upper."),
+        convention: str = typer.Option(
+            "fvcore", "--convention", "-c", help="FLOPs convention (`archtools conventions`)."
+        ),
         fmt: Format = FORMAT_OPTION,
     ) -> None:
         """Count the architectures within a FLOPs budget: a guaranteed [lower, upper] bracket."""
         h, w, k = resolve_resolution(resolution, preset)
-        emit(count_output(budget_gflops, min_gflops, h, w, k, rel_width), fmt)
+        emit(count_output(budget_gflops, min_gflops, h, w, k, rel_width, convention), fmt)
 
     @space_app.command("histogram")
     def histogram(

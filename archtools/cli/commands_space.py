@@ -114,13 +114,16 @@ def space(
     ctx: typer.Context,
     preset: str = typer.Option("linemod", "--preset", help=PRESET_HELP),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RESOLUTION_HELP),
+    convention: str = typer.Option(
+        "fvcore", "--convention", "-c", help="FLOPs convention (`archtools conventions`)."
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Print the exact size of the space and a per-layer table (shapes, candidate FLOPs min/max)."""
     if ctx.invoked_subcommand is not None:
         return
     h, w, k = resolve_resolution(resolution, preset)
-    emit(space_summary(h, w, k), fmt)
+    emit(space_summary(h, w, k, convention), fmt)
 
 
 def register(app: typer.Typer) -> None:
