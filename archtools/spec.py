@@ -46,7 +46,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from archtools.errors import ArchtoolsError
-from archtools.io import atomic_write_text
+from archtools.io import atomic_write_text, check_json_limits, loads_json, read_text_file
 from archtools.space.arch import Arch, mask_from_names, names_from_mask
 from archtools.space.candidates import (
     CANDIDATE_NAMES,
@@ -71,6 +71,8 @@ DEFAULT_NAME: Final = "unnamed"
 """The ``name`` of a spec that gives none (chosen here)."""
 MIN_KEYPOINTS: Final = 1
 SCHEMA_DIALECT: Final = "https://json-schema.org/draft/2020-12/schema"
+_EXACT: Final = 2**53
+"""Largest integral float read as an integer (``256.0`` is 256; JSON Schema agrees)."""
 
 _CandidateName = Annotated[str, Field(json_schema_extra={"enum": list(CANDIDATE_NAMES)})]
 _Layer = Annotated[
@@ -163,6 +165,8 @@ class _Checker:
         return value
 
     def integer(self, value: object, path: str, lo: int, hi: int | None = None) -> int:
+        if isinstance(value, float) and value.is_integer() and abs(value) <= _EXACT:
+            value = int(value)  # 256.0 is the integer 256, as in JSON Schema
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(path, f"expected an integer, got {_got(value)}")
         if hi is None and value < lo:
@@ -225,6 +229,7 @@ class _Checker:
         return d
 
     def spec(self, obj: object) -> dict[str, Any]:
+        check_json_limits(obj, self.source)
         d = self.obj(obj, "$", "a JSON object (an architecture spec)")
         fmt = self.constant(d, "format", SPEC_FORMAT)
         space = self.constant(d, "space", SPACE_ID)
@@ -391,19 +396,6 @@ def parse_spec(obj: Any, source: str | None = None) -> ArchSpec:
     return spec
 
 
-def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    d: dict[str, Any] = {}
-    for k, v in pairs:
-        if k in d:
-            raise ArchtoolsError(f"duplicate key {k!r} in a JSON object")
-        d[k] = v
-    return d
-
-
-def _no_constant(name: str) -> Any:
-    raise ArchtoolsError(f"{name} is not valid JSON")
-
-
 def loads_spec(text: str, source: str | None = None) -> ArchSpec:
     """Parse and validate spec JSON text.
 
@@ -416,25 +408,16 @@ def loads_spec(text: str, source: str | None = None) -> ArchSpec:
         ...
         archtools.errors.ArchtoolsError: a.json:2:11: invalid JSON: Expecting value
     """
-    try:
-        obj = json.loads(text, object_pairs_hook=_no_duplicate_keys, parse_constant=_no_constant)
-    except json.JSONDecodeError as exc:
-        at = f"{exc.lineno}:{exc.colno}"
-        where = f"{source}:{at}" if source else f"line {at}"
-        what = "empty document" if not text.strip() else exc.msg
-        raise ArchtoolsError(f"invalid JSON: {what}", where=where) from None
-    except ArchtoolsError as exc:
-        raise ArchtoolsError(f"invalid JSON: {exc.message}", where=source) from None
+    obj = loads_json(text, source)
     return parse_spec(obj, source)
-
-
-_OS_ERRORS: dict[type[OSError], str] = {
-    FileNotFoundError: "file not found", IsADirectoryError: "is a directory"
-}
 
 
 def load_spec(path: str | os.PathLike[str]) -> ArchSpec:
     """Read and validate a spec file; every error names the file.
+
+    Only a regular file is read (a FIFO or a device is refused before it is opened), up to
+    :func:`~archtools.io.max_read_bytes` (64 MiB unless ``$ARCHTOOLS_MAX_SPEC_BYTES`` says);
+    nesting and integers are bounded as in :func:`~archtools.io.loads_json`.
 
     Example:
         >>> load_spec("/nonexistent/a.json")
@@ -442,15 +425,7 @@ def load_spec(path: str | os.PathLike[str]) -> ArchSpec:
         ...
         archtools.errors.ArchtoolsError: /nonexistent/a.json: cannot read spec: file not found
     """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ArchtoolsError(f"cannot read spec: not UTF-8 (byte {exc.start})", str(p)) from None
-    except OSError as exc:
-        why = _OS_ERRORS.get(type(exc), exc.strerror or str(exc))
-        raise ArchtoolsError(f"cannot read spec: {why}", where=str(p)) from None
-    return loads_spec(text, source=str(p))
+    return loads_spec(read_text_file(path, "spec"), source=str(Path(path)))
 
 
 def spec_to_dict(spec: ArchSpec) -> dict[str, Any]:

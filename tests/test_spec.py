@@ -102,7 +102,9 @@ BAD_SPECS: dict[str, tuple[Callable[[dict[str, Any]], None], str, tuple[str, ...
     "input-not-object": (_set("input", value=[64, 64]), "$.input", ("object", "array")),
     "height-missing": (_pop("input", "height"), "$.input", ("missing", "'height'")),
     "width-missing": (_pop("input", "width"), "$.input", ("missing", "'width'")),
-    "height-float": (_set("input", "height", value=64.0), "$.input.height", ("integer", "64.0")),
+    "height-fraction": (
+        _set("input", "height", value=64.5), "$.input.height", ("integer", "64.5")
+    ),
     "height-string": (_set("input", "height", value="64"), "$.input.height", ("integer", "'64'")),
     "width-bool": (_set("input", "width", value=True), "$.input.width", ("integer", "boolean")),
     "height-small": (
@@ -390,11 +392,7 @@ def test_schema_agrees_with_the_validator(good: dict[str, Any]) -> None:
     assert not list(validator.iter_errors(good))
     for s in sample_specs(3, 0, SIDE, SIDE, 9):
         assert not list(validator.iter_errors(spec_to_dict(s)))
-    # JSON Schema counts 64.0 as an integer; the validator (and Python's json) does not
-    laxer = {"height-float"}
     for case, (mutate, _, _) in BAD_SPECS.items():
-        if case in laxer:
-            continue
         data = copy.deepcopy(good)
         mutate(data)
         assert list(validator.iter_errors(data)), f"schema accepts bad spec {case}"

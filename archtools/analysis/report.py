@@ -45,7 +45,7 @@ from archtools.analysis.report_sections import (
 from archtools.analysis.sources import Source, load_source
 from archtools.errors import ArchtoolsError
 from archtools.flops import get_convention
-from archtools.io import atomic_write_bytes, atomic_write_text
+from archtools.io import atomic_write_bytes, atomic_write_text, ensure_dir
 from archtools.space import SearchSpace
 from archtools.space.macro import SPACE_ID
 
@@ -184,7 +184,7 @@ def write_report(
         command=command,
     )
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out)
     md, images = render_markdown(doc, IMAGE_DIR)
     written = []
     for rel, data in images.items():

@@ -1,9 +1,15 @@
 """What a run directory says about its run, and the defaults used where it says nothing.
 
-A run directory must hold only the trace (SPEC section 8). When it also holds the trainer's
-resolved config (``config.json``, ``config.yaml`` or ``config.yml``) and ``final_spec.json``,
-they are used; nothing else is required. Every value records where it came from, and a note
-says so whenever a default stood in:
+**An archtools run** (``run.json`` of format :data:`RUN_FORMAT`, written by ``archtools search``)
+is read as the trainer writes it: the resolved ``config.yaml`` beside it gives ``height``,
+``width``, ``keypoints``, ``budget_gflops``, ``gate`` and ``convention`` under exactly these
+top-level keys; nothing is guessed or inferred (a missing or malformed file is an error naming
+it).
+
+**A foreign run directory** needs only the trace (SPEC section 8). When it also holds a config
+(``config.json``, ``config.yaml`` or ``config.yml``) and ``final_spec.json``, they are used;
+nothing else is required. A directory holding neither an archtools run nor a trace is refused.
+Every value records where it came from, and a note says so whenever a default stood in:
 
 * resolution and keypoints: the config, else ``final_spec.json``, else the given default (the
   CLI's ``--resolution``; a note says when the run overrules it), else the ``linemod`` preset
@@ -13,8 +19,9 @@ says so whenever a default stood in:
 * gate type (``polarized``, ``softmax`` (DARTS), ``sigmoid`` (DNAL)): the config, else detected
   from the weights by the caller (:mod:`archtools.analysis.trace`).
 
-Config keys are looked up by name at any depth, the shallowest first: ``height``/``width``
-(or ``input_height``/``input_width``, or ``resolution`` as ``"HxW"`` or ``[h, w]``),
+A foreign config's keys are looked up by name at any depth, the shallowest first:
+``height``/``width`` (or ``input_height``/``input_width``, or ``resolution`` as ``"HxW"`` or
+``[h, w]``),
 ``keypoints``/``num_keypoints``, ``budget_gflops``/``flops_budget_gflops``,
 ``gate``/``gate_type``, ``convention``/``flops_convention``.
 
@@ -38,11 +45,19 @@ import pandas as pd
 
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, get_convention
+from archtools.io import read_text_file
 from archtools.space.macro import DEFAULT_PRESET, check_resolution, get_preset, parse_resolution
 from archtools.space.selection import gate_kind
 
 CONFIG_NAMES: Final = ("config.json", "config.yaml", "config.yml")
 FINAL_SPEC_NAME: Final = "final_spec.json"
+RUN_NAME: Final = "run.json"
+RUN_FORMAT: Final = "archtools.run/1"
+"""The ``format`` of the ``run.json`` that ``archtools search`` and ``train`` write."""
+OWN_CONFIG_NAME: Final = "config.yaml"
+TRACE_NAMES: Final = ("gates.csv", "gates.parquet", "scalars.csv", "scalars.parquet")
+
+
 def _walk(obj: Any, depth: int = 0) -> Iterator[tuple[int, str, Any]]:
     if isinstance(obj, dict):
         for k, v in obj.items():
@@ -124,7 +139,7 @@ class RunInfo:
 def load_config(path: Path) -> dict[str, Any]:
     """Read a JSON or YAML config into a dict (errors name the file)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_text_file(path, "config")
         if path.suffix == ".json":
             data = json.loads(text)
         else:
@@ -181,6 +196,79 @@ def budget_from_scalars(scalars: pd.DataFrame | None) -> float | None:
     return float(round(float(np.median(best)), 6))
 
 
+def _own_run(run_dir: Path) -> dict[str, Any] | None:
+    """``run.json`` when it is an archtools run's (None for a foreign directory)."""
+    p = run_dir / RUN_NAME
+    if not p.exists():
+        return None
+    try:
+        summary = json.loads(read_text_file(p, "run summary"))
+    except ValueError as exc:
+        raise ArchtoolsError(f"not a JSON run summary: {exc}", where=str(p)) from None
+    if not isinstance(summary, dict) or summary.get("format") != RUN_FORMAT:
+        return None
+    return summary
+
+
+def _own_info(
+    run_dir: Path,
+    summary: dict[str, Any],
+    resolution: tuple[int, int] | None,
+    budget_gflops: float | None,
+    convention: str | None,
+) -> RunInfo:
+    """The run info of an archtools run: its ``config.yaml`` read key by key."""
+    cfg_path = run_dir / OWN_CONFIG_NAME
+    if not cfg_path.exists():
+        raise ArchtoolsError(
+            f"an archtools run ({RUN_NAME}) without its {OWN_CONFIG_NAME}", where=str(run_dir)
+        )
+    cfg = load_config(cfg_path)
+    src = f"config ({OWN_CONFIG_NAME})"
+
+    def need(key: str, kind: type | tuple[type, ...]) -> Any:
+        v = cfg.get(key)
+        if not isinstance(v, kind) or isinstance(v, bool):
+            want = "a number" if isinstance(kind, tuple) else f"a {kind.__name__}"
+            raise ArchtoolsError(f"key {key!r} missing or not {want}", where=str(cfg_path))
+        return v
+
+    hw = check_resolution(need("height", int), need("width", int), where=str(cfg_path))
+    notes: list[str] = []
+    if resolution is not None and tuple(resolution) != hw:
+        notes.append(
+            f"--resolution {resolution[0]}x{resolution[1]} not used: the run's {src} "
+            f"says {hw[0]}x{hw[1]}"
+        )
+    gate, g_src = "unknown", "none"
+    budget, b_src = budget_gflops, "argument" if budget_gflops is not None else "none"
+    if summary.get("kind") == "search":
+        gate, g_src = gate_kind(need("gate", str)), src
+        if budget is None:
+            budget, b_src = float(need("budget_gflops", (int, float))), src
+    elif budget is None:
+        notes.append(f"a {summary.get('kind')} run: it has no FLOPs budget")
+    spec_path = run_dir / FINAL_SPEC_NAME
+    conv = get_convention(convention or str(need("convention", str))).name
+    return RunInfo(
+        run_dir,
+        hw[0],
+        hw[1],
+        int(need("keypoints", int)),
+        src,
+        src,
+        budget,
+        b_src,
+        gate,
+        g_src,
+        conv,
+        cfg,
+        cfg_path,
+        spec_path if spec_path.is_file() else None,
+        notes,
+    )
+
+
 def run_info(
     run_dir: Path | None,
     *,
@@ -202,11 +290,26 @@ def run_info(
 
     Returns:
         The run info, with a note for every default used.
+
+    Raises:
+        ArchtoolsError: a directory holding neither an archtools run nor a trace; an archtools
+            run whose ``run.json`` or ``config.yaml`` is missing or malformed.
     """
+    if run_dir is not None:
+        summary = _own_run(run_dir)
+        if summary is not None:
+            return _own_info(run_dir, summary, resolution, budget_gflops, convention)
+        known = (*CONFIG_NAMES, FINAL_SPEC_NAME, *TRACE_NAMES)
+        if not any((run_dir / n).exists() for n in known):
+            raise ArchtoolsError(
+                f"not a run directory: it holds neither an archtools run ({RUN_NAME} and "
+                f"{OWN_CONFIG_NAME}) nor a gate trace (gates.csv or gates.parquet)",
+                where=str(run_dir),
+            )
     notes: list[str] = []
     cfg: dict[str, Any] = {}
     cfg_path = (
-        next((run_dir / n for n in CONFIG_NAMES if (run_dir / n).is_file()), None)
+        next((run_dir / n for n in CONFIG_NAMES if (run_dir / n).exists()), None)
         if run_dir
         else None
     )
@@ -251,7 +354,7 @@ def run_info(
 
     budget, b_src = budget_gflops, "argument" if budget_gflops is not None else "none"
     if budget is None:
-        b = find_key(cfg, ("budget_gflops", "flops_budget_gflops", "budget_g")) if cfg else None
+        b = find_key(cfg, ("budget_gflops", "flops_budget_gflops")) if cfg else None
         if isinstance(b, int | float) and not isinstance(b, bool):
             budget, b_src = float(b), f"config ({cfg_path.name})"  # type: ignore[union-attr]
     if budget is None:

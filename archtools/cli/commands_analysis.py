@@ -22,10 +22,13 @@ from typing import Any
 import typer
 
 from archtools.cli.common import FORMAT_OPTION
-from archtools.cli.output import Format, Output, Table, emit
+from archtools.cli.output import Format, Output, Table, emit, say
 from archtools.errors import ArchtoolsError
 from archtools.flops import GFLOP
 from archtools.space.macro import parse_resolution
+
+app = typer.Typer()
+"""The commands of this module (the ``plot`` group among them)."""
 
 plot_app = typer.Typer(
     help="Plots of a run (gates, heatmap, flops, polarization, sensitivity) or a spec (arch); "
@@ -52,7 +55,7 @@ def _trace(run: Path, resolution: str | None) -> Any:
 
 
 def _say(msg: str) -> None:
-    typer.echo(msg, err=True)
+    say(msg)  # once: a warning the CLI printed already is not repeated
 
 
 def _notes(trace: Any) -> None:
@@ -78,6 +81,7 @@ def _layer_rows(spec: Any) -> list[list[Any]]:
     ]
 
 
+@app.command("trace")
 def trace_summary(
     run: Path = typer.Argument(..., help=RUN_HELP, show_default=False),
     threshold: float = typer.Option(0.5, "--threshold", "-t", help=THRESHOLD_HELP),
@@ -106,6 +110,7 @@ def trace_summary(
         _notes(t)
 
 
+@app.command("discretize")
 def discretize_cmd(
     run: Path = typer.Argument(..., help=RUN_HELP, show_default=False),
     threshold: float = typer.Option(0.5, "--threshold", "-t", help=THRESHOLD_HELP),
@@ -252,6 +257,7 @@ def plot_arch_cmd(
     _save(plot_arch(load_source(spec, resolution=_res(resolution)).spec), output)
 
 
+@app.command("graph")
 def graph_cmd(
     spec: Path = typer.Argument(..., help="Spec file (or a run directory).", show_default=False),
     output: Path = typer.Option(
@@ -329,6 +335,7 @@ def _consensus_output(c: dict[str, Any]) -> Output:
     return Output(c, [Table(["layer", "selection frequency", "majority"], rows)], summary)
 
 
+@app.command("diff")
 def diff_cmd(
     specs: list[Path] = typer.Argument(
         ...,
@@ -367,6 +374,7 @@ def diff_cmd(
         emit(_diff_output(diff_specs(loaded[0], loaded[1])), fmt)
 
 
+@app.command("report")
 def report_cmd(
     inputs: list[Path] = typer.Argument(
         ..., help="Run directories and/or spec files.", show_default=False
@@ -416,6 +424,7 @@ def report_cmd(
     typer.echo(f"wrote {files.html} and {files.markdown} ({len(files.images)} images)")
 
 
+@app.command("synth-trace")
 def synth_trace_cmd(
     run: Path = typer.Argument(..., help="Run directory to write.", show_default=False),
     steps: int = typer.Option(600, "--steps", help="Optimiser steps (308 rows each)."),
@@ -448,12 +457,4 @@ def synth_trace_cmd(
     typer.echo(f"wrote {d / ('gates.' + table)} ({steps * 308:,} rows)")
 
 
-def register(app: typer.Typer) -> None:
-    """Attach the analysis commands to the main app."""
-    app.command("synth-trace")(synth_trace_cmd)
-    app.command("trace")(trace_summary)
-    app.command("discretize")(discretize_cmd)
-    app.add_typer(plot_app, name="plot")
-    app.command("graph")(graph_cmd)
-    app.command("diff")(diff_cmd)
-    app.command("report")(report_cmd)
+app.add_typer(plot_app, name="plot")

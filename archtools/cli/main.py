@@ -8,11 +8,14 @@ analytic commands start fast.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+import warnings
 
 import typer
 
+from archtools.cli.output import show_warning
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
 
 app = typer.Typer(
@@ -28,12 +31,13 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    # Each group module defines its commands in a ``register(app)`` function, called here
-    # explicitly, so there is no registration as an import side effect.
+    # Each command module defines its commands on its own ``app`` (typer), groups as named
+    # sub-apps of it; here each module's app is added, nameless, so its commands and groups
+    # join the top level, in this order.
     from archtools.cli import (
         commands_analysis,
         commands_bench,
-        commands_budget,
+        commands_data,
         commands_demo,
         commands_eval,
         commands_flops,
@@ -41,11 +45,11 @@ def _register() -> None:
         commands_search,
         commands_space,
         commands_spec,
+        commands_study,
     )
 
     for mod in (
         commands_space,
-        commands_budget,
         commands_flops,
         commands_memory,
         commands_spec,
@@ -53,9 +57,11 @@ def _register() -> None:
         commands_analysis,
         commands_eval,
         commands_bench,
+        commands_data,
         commands_demo,
+        commands_study,
     ):
-        mod.register(app)
+        app.add_typer(mod.app)
 
 
 _register()
@@ -66,9 +72,43 @@ def _fail(code: int, message: str) -> None:
     raise SystemExit(code)
 
 
+BROKEN_PIPE_EXIT = 128 + 13
+"""Exit status when the reader of stdout went away (``archtools sample | head -1``): that of a
+process ended by SIGPIPE, as the shell reports it."""
+_INPUT_OS_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, FileExistsError,
+                    PermissionError)
+
+
+def _os_message(exc: OSError) -> str:
+    """An OS error as one line naming its file, without Python's class name."""
+    why = exc.strerror or str(exc)
+    return f"{exc.filename}: {why}" if exc.filename is not None else why
+
+
+def _quiet_broken_pipe() -> None:
+    # stdout's reader is gone: point it at /dev/null so that the interpreter's last flush at
+    # exit does not print "Exception ignored ... BrokenPipeError", and end as SIGPIPE would
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    raise SystemExit(BROKEN_PIPE_EXIT)
+
+
+def _pipe_broke() -> bool:
+    """Whether click ended the command on a broken stdout: it swaps in its flush wrapper
+    (``PacifyFlushWrapper``, in click or in the copy typer bundles) and exits 1."""
+    return type(sys.stdout).__name__.lstrip("_") == "PacifyFlushWrapper"
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Run the CLI (console script ``archtools`` and ``python -m archtools``)."""
+    """Run the CLI (console script ``archtools`` and ``python -m archtools``).
+
+    Errors end as one line (``archtools: error: ...``): bad input exits 2, a failure 1; a
+    broken stdout pipe ends quietly (exit 141); warnings print as one ``warning:`` line each.
+    """
     debug = os.environ.get("ARCHTOOLS_DEBUG") == "1"
+    if not debug:
+        warnings.showwarning = show_warning
     try:
         app(args=argv, standalone_mode=True)
     except (ArchtoolsError, ArchtoolsFailure) as exc:
@@ -78,8 +118,20 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         _fail(130, "interrupted")
     except SystemExit:
+        if _pipe_broke():
+            _quiet_broken_pipe()
         raise
+    except BrokenPipeError:
+        _quiet_broken_pipe()
+    except OSError as exc:
+        if debug:
+            raise
+        _fail(2 if isinstance(exc, _INPUT_OS_ERRORS) else 1, _os_message(exc))
+    except RecursionError:
+        if debug:
+            raise
+        _fail(1, "input nested too deeply to process (set ARCHTOOLS_DEBUG=1 for the traceback)")
     except Exception as exc:  # an unexpected bug: one line unless debugging
         if debug:
             raise
-        _fail(1, f"{type(exc).__name__}: {exc} (set ARCHTOOLS_DEBUG=1 for the traceback)")
+        _fail(1, f"internal error: {exc} (set ARCHTOOLS_DEBUG=1 for the traceback)")

@@ -1,4 +1,5 @@
-"""The one output helper: every command prints through :func:`emit`.
+"""The one output helper: every command prints through :func:`emit` (data) and :func:`say`
+(remarks on stderr).
 
 A command builds an :class:`Output` (a JSON payload for machines, plus tables and summary lines
 for people) and :func:`emit` renders it as ``table`` (aligned text), ``json`` or ``md``.
@@ -19,7 +20,7 @@ import json
 import sys
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import Any, TextIO
 
 
 class Format(str, Enum):
@@ -113,3 +114,35 @@ def render(out: Output, fmt: Format | str) -> str:
 def emit(out: Output, fmt: Format | str) -> None:
     """Print an :class:`Output` to stdout."""
     sys.stdout.write(render(out, fmt) + "\n")
+
+
+_warned: set[str] = set()
+"""Warning lines :func:`show_warning` printed in this process (:func:`say` skips them)."""
+
+
+def say(line: str) -> None:
+    """Print one remark line to stderr, unless :func:`show_warning` printed it already."""
+    if line not in _warned:
+        sys.stderr.write(line + "\n")
+
+
+def show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: TextIO | None = None,
+    line: str | None = None,
+) -> None:
+    """A :func:`warnings.showwarning` that prints one clean ``warning: ...`` line.
+
+    No source file, line number or code (Python's default adds them); the CLI installs it.
+
+    Example:
+        >>> show_warning(UserWarning("gates.csv: 3 row(s) skipped"), UserWarning, "x.py", 1,
+        ...              file=sys.stdout)
+        warning: gates.csv: 3 row(s) skipped
+    """
+    text = "warning: " + " ".join(str(message).split("\n"))
+    _warned.add(text)
+    (file or sys.stderr).write(text + "\n")

@@ -37,7 +37,7 @@ from archtools.data.heatmaps import DEFAULT_SIGMA
 from archtools.data.options import RUNTIME_DATA_KEYS, DataConfig, as_block, merge_blocks
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
-from archtools.io import atomic_write_text
+from archtools.io import atomic_write_text, read_text_file
 from archtools.budget.fit import FitMode
 from archtools.search.schedules import DEFAULT_LAMBDA, ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
@@ -54,7 +54,18 @@ CONFIG_NAME = "config.yaml"
 DEFAULT_STEPS = 30
 """Steps of a search or training run that gives neither ``steps`` nor ``epochs``."""
 RESUMABLE_KEYS = frozenset(
-    {"steps", "epochs", "progress", "checkpoint_every", "num_threads", "fault_nan_at_step"}
+    {
+        "steps",
+        "epochs",
+        "progress",
+        "checkpoint_every",
+        "log_every",
+        "num_threads",
+        "device",
+        "cudnn_benchmark",
+        "matmul_precision",
+        "channels_last",
+    }
 )
 """Keys a resumed run may change (everything else must equal the saved config)."""
 
@@ -90,13 +101,25 @@ class RunConfig(BaseModel):
     # runtime
     seed: int = Field(0, ge=0)
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    amp: Literal["auto", "on", "off"] = Field("auto", description="auto: on with CUDA only")
+    amp: Literal["auto", "bf16", "fp16", "off"] = Field(
+        "auto",
+        description="autocast dtype; auto: bf16 on a CUDA device that has it, else fp16 (with "
+        "loss scaling), off on the CPU (bf16 is allowed there)",
+    )
     num_threads: int | None = Field(None, ge=1)
     checkpoint_every: int = Field(10, ge=1)
-    progress: bool = True
-    fault_nan_at_step: int | None = Field(
-        None, ge=1, description="testing aid: feed NaN images at this step"
+    log_every: int = Field(
+        10, ge=1, description="steps between copies of the trace values off the device"
     )
+    progress: bool = True
+    # CUDA only (chosen, not measured: no GPU was lent): cuDNN autotuning pays off for the
+    # fixed input size of a run; "high" lets float32 matmuls and convolutions use TF32;
+    # channels-last is left off until measured against the fused layers' own kernels
+    cudnn_benchmark: bool = Field(True, description="CUDA: torch.backends.cudnn.benchmark")
+    matmul_precision: Literal["highest", "high", "medium"] = Field(
+        "high", description="CUDA: torch.set_float32_matmul_precision (high: TF32)"
+    )
+    channels_last: bool = Field(False, description="CUDA: model and inputs channels-last")
     convention: str = DEFAULT_CONVENTION
 
     @model_validator(mode="before")
@@ -343,7 +366,7 @@ def load_config_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        text = read_text_file(p, "config")
     except (OSError, UnicodeDecodeError) as exc:
         raise ArchtoolsError(f"cannot read config: {exc}", where=str(p)) from None
     try:

@@ -108,7 +108,7 @@ class Arch:
         space, f, body = parts
         if space != SPACE_ID:
             raise ArchtoolsError(f"unknown space {space!r} in compact id (expected {SPACE_ID!r})")
-        if not (f.isdigit() and int(f) < NUM_FUSIONS):
+        if f not in [str(i) for i in range(NUM_FUSIONS)]:  # canonical ASCII digits only
             raise ArchtoolsError(f"bad fusion {f!r} in compact id: expected 0..{NUM_FUSIONS - 1}")
         hexes = body.split(".")
         if len(hexes) != NUM_LAYERS:
