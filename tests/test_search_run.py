@@ -21,6 +21,7 @@ from archtools.errors import ArchtoolsFailure
 from archtools.nn import build_network
 from archtools.search.checkpoint import last_checkpoint_path, load_checkpoint
 from archtools.search.config import build_search_config
+from archtools.search.loop import Hooks
 from archtools.search.trainer import run_search
 from archtools.spec import load_spec
 
@@ -174,23 +175,30 @@ def test_sigkill_and_resume_log_every_step_once(straight_run: Path, tmp_path: Pa
         assert (run / name).read_bytes() == (straight_run / name).read_bytes()
 
 
+def nan_images_at(step: int) -> Hooks:
+    """The test-only fault: NaN images in the weights step of ``step``."""
+    return Hooks(
+        on_batch=lambda s, phase, x: x * float("nan") if (s, phase) == (step, "weights") else x
+    )
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path: Path) -> None:
     run = tmp_path / "nan"
-    cfg = build_search_config({**TINY, "steps": 8, "checkpoint_every": 3, "fault_nan_at_step": 5})
+    cfg = build_search_config({**TINY, "steps": 8, "checkpoint_every": 3})
     with pytest.raises(ArchtoolsFailure, match=r"non-finite loss \(nan\).* step 5.*last good"):
-        run_search(cfg, run)
+        run_search(cfg, run, hooks=nan_images_at(5))
     assert load_checkpoint(last_checkpoint_path(run))["step"] == 3
     summary = json.loads((run / "run.json").read_text())
     assert summary["status"] == "failed" and "step 5" in summary["failure"]
     assert not (run / "final_spec.json").exists()
     # the kept checkpoint resumes (without the fault) to a complete, step-unique trace
-    fixed = build_search_config({**TINY, "steps": 8, "checkpoint_every": 3})
-    run_search(fixed, run, resume=True)
+    run_search(cfg, run, resume=True)
     assert list(_rows_per_step(run / "scalars.csv").index) == list(range(1, 9))
 
 
 def test_nan_exit_code_through_main(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    flags = _set_flags({**TINY, "fault_nan_at_step": 1})
+    # a real divergence: AdamW with lr 1e30 overflows the weights after the first step
+    flags = _set_flags({**TINY, "lr_weights": 1e30})
     with pytest.raises(SystemExit) as exit_info:
         main(["search", "--out", str(tmp_path / "r"), "--steps", "2", *flags])
     assert exit_info.value.code == 1

@@ -3,9 +3,12 @@
 Both read an optional YAML/JSON ``--config``, let the flags (and ``--set KEY=VALUE``) override
 it, save the resolved config into ``--out`` and train there with a progress bar; at the end they
 print a summary (``--format table|json|md``). ``--resume`` continues a run from its last
-checkpoint with its saved config (only ``steps``/``epochs`` and runtime keys may change).
-Under ``torchrun --nproc_per_node N -m archtools search ...`` every process runs the command and
-rank 0 writes the run directory and prints.
+checkpoint with its saved config (only ``steps``/``epochs`` and runtime keys may change); on a
+finished run it changes nothing and says so. ``--restart`` discards the run in ``--out`` and
+starts over. A run directory is locked while its run lives: a second run on it is refused.
+Under ``torchrun --nproc_per_node N -m archtools search ...`` (or ``srun``, whose task
+variables are mapped) every process runs the command and rank 0 writes the run directory and
+prints. SIGTERM writes a checkpoint and stops (exit 1); ``--resume`` continues.
 
 Example:
     >>> _overrides("48x64", 5, None, ["seed=2", "gate=darts"], None, gate="sigmoid")
@@ -20,6 +23,14 @@ from typing import Any
 
 import typer
 
+from archtools.cli.commands_data import (
+    DATA_OPTION,
+    LAYOUT_OPTION,
+    OBJECT_OPTION,
+    SPLIT_OPTION,
+    SUBSET_OPTION,
+    data_block,
+)
 from archtools.cli.common import FORMAT_OPTION
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
@@ -29,7 +40,15 @@ CONFIG_HELP = "YAML or JSON config file; the flags override it."
 SET_HELP = "Override any config key: KEY=VALUE (repeatable; VALUE parsed as YAML)."
 # options that `search` and `train` share
 CONFIG_OPTION = typer.Option(None, "--config", "-c", help=CONFIG_HELP)
-RESUME_OPTION = typer.Option(False, "--resume", help="Continue from checkpoints/last.pt.")
+RESUME_OPTION = typer.Option(
+    False, "--resume", help="Continue from checkpoints/last.pt (a finished run is left as it is)."
+)
+RESTART_OPTION = typer.Option(
+    False,
+    "--restart",
+    help="Discard the run in --out (only the files a run writes) and start over, e.g. one "
+    "killed before its first checkpoint.",
+)
 SET_OPTION = typer.Option(None, "--set", help=SET_HELP)
 PROGRESS_OPTION = typer.Option(None, "--progress/--no-progress", help="Progress bar.")
 
@@ -48,6 +67,7 @@ def _overrides(
     progress: bool | None,
     **flags: Any,
 ) -> dict[str, Any]:
+    from archtools.data.options import merge_blocks
     from archtools.search.config import parse_set_options
 
     if steps is not None and epochs is not None:
@@ -55,7 +75,7 @@ def _overrides(
     hw = _resolution(resolution)
     out = parse_set_options(sets)  # the flags given win over --set; those not given are None
     given = {**flags, "steps": steps, "epochs": epochs, "progress": progress}
-    out.update({k: v for k, v in given.items() if v is not None})
+    out = merge_blocks(out, {k: v for k, v in given.items() if v is not None})
     if steps is not None or epochs is not None:
         out.pop("epochs" if steps is not None else "steps", None)
     if hw is not None:
@@ -94,118 +114,138 @@ def _is_main() -> bool:
     return os.environ.get("RANK", "0") == "0"
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools search`` and ``archtools train`` to the main app."""
+def _note(note: str | None) -> None:
+    if note and _is_main():
+        typer.echo(f"note: {note}", err=True)
 
-    @app.command("search")
-    def search(
-        out: Path = typer.Option(..., "--out", "-o", help=OUT_HELP),
-        config: Path | None = CONFIG_OPTION,
-        gate: str | None = typer.Option(
-            None, "--gate", help="polarized (FPG-NAS), softmax (DARTS) or sigmoid (DNAL)."
-        ),
-        budget_gflops: float | None = typer.Option(
-            None,
-            "--budget-gflops",
-            help="FLOPs budget in GFLOPs at the search resolution "
-            "(default: 40% of the supernet there).",
-        ),
-        resolution: str | None = typer.Option(
-            None, "--resolution", help="Input HxW (default 64x64)."
-        ),
-        steps: int | None = typer.Option(None, "--steps", help="Search steps (default 30)."),
-        epochs: int | None = typer.Option(
-            None, "--epochs", help="Search epochs (instead of steps)."
-        ),
-        batch_size: int | None = typer.Option(
-            None, "--batch-size", help="Batch per process (default 4)."
-        ),
-        seed: int | None = typer.Option(None, "--seed", help="Seed (default 0)."),
-        impl: str | None = typer.Option(
-            None, "--impl", help="Supernet layers: fast (default, fused) or naive."
-        ),
-        resume: bool = RESUME_OPTION,
-        sets: list[str] | None = SET_OPTION,
-        progress: bool | None = PROGRESS_OPTION,
-        fmt: Format = FORMAT_OPTION,
-    ) -> None:
-        """Search the gated supernet on synthetic (or folder) data; write the run directory."""
-        from archtools.search.config import build_search_config as build
-        from archtools.search.trainer import run_search
 
-        flags = {
-            "gate": gate,
-            "budget_gflops": budget_gflops,
-            "batch_size": batch_size,
-            "seed": seed,
-            "impl": impl,
-        }
-        over = _overrides(resolution, steps, epochs, sets, progress, **flags)
-        cfg = _merged(build, out, config, over, resume)
-        result = run_search(cfg, out, resume=resume)
-        if _is_main():
-            s = result.summary
-            rows = [[i, ", ".join(lay)] for i, lay in enumerate(result.spec.layers)]
-            rows.append(["fusion", result.spec.fusion])
-            emit(
-                Output(
-                    data=s,
-                    tables=[Table(["layer", "kept"], rows, title="final_spec.json")],
-                    summary=[
-                        ("run", str(out)),
-                        ("gate", s["gate"]),
-                        ("steps", f"{s['steps_done']} / {s['steps_total']}"),
-                        ("budget (GFLOPs)", f"{s['budget_gflops']:.6g}"),
-                        ("expected (GFLOPs)", f"{s['final']['flops_expected_gflops']:.6g}"),
-                        ("final spec (GFLOPs)", f"{s['final']['spec_gflops']:.6g}"),
-                        ("active candidates", str(s["final"]["active_candidates"])),
-                        ("wall (s)", f"{s['wall_s']:.1f}"),
-                    ],
-                ),
-                fmt,
-            )
+app = typer.Typer()
+"""The commands of this module (``search``, ``train``), added to the main app by ``cli.main``."""
 
-    @app.command("train")
-    def train(
-        spec_path: Path = typer.Argument(..., metavar="SPEC", help="Spec JSON of the network."),
-        out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt at the end)."),
-        config: Path | None = CONFIG_OPTION,
-        resolution: str | None = typer.Option(
-            None, "--resolution", help="Input HxW (default: the spec's)."
-        ),
-        steps: int | None = typer.Option(None, "--steps", help="Training steps (default 30)."),
-        epochs: int | None = typer.Option(None, "--epochs", help="Epochs (instead of steps)."),
-        batch_size: int | None = typer.Option(None, "--batch-size", help="Batch per process."),
-        seed: int | None = typer.Option(None, "--seed", help="Seed."),
-        resume: bool = RESUME_OPTION,
-        sets: list[str] | None = SET_OPTION,
-        progress: bool | None = PROGRESS_OPTION,
-        fmt: Format = FORMAT_OPTION,
-    ) -> None:
-        """Train the discrete network of SPEC on the search's data; write model.pt."""
-        from archtools.search.config import build_train_config as build
-        from archtools.search.train import train_network
-        from archtools.spec import load_spec
 
-        spec = load_spec(spec_path)
-        flags = {"batch_size": batch_size, "seed": seed}
-        over = _overrides(resolution, steps, epochs, sets, progress, **flags)
-        base = {"height": spec.input.height, "width": spec.input.width, "keypoints": spec.keypoints}
-        cfg = _merged(build, out, config, over, resume, base=base)
-        result = train_network(spec, cfg, out, resume=resume)
-        if _is_main():
-            s = result.summary
-            emit(
-                Output(
-                    data=s,
-                    summary=[
-                        ("run", str(out)),
-                        ("spec", s["spec"]),
-                        ("GFLOPs", f"{s['gflops']:.6g}"),
-                        ("steps", f"{s['steps_done']} / {s['steps_total']}"),
-                        ("validation loss", f"{result.loss_val:.6g}"),
-                        ("model", str(out / "model.pt")),
-                    ],
-                ),
-                fmt,
-            )
+@app.command("search")
+def search(
+    out: Path = typer.Option(..., "--out", "-o", help=OUT_HELP),
+    config: Path | None = CONFIG_OPTION,
+    gate: str | None = typer.Option(
+        None, "--gate", help="polarized (FPG-NAS), softmax (DARTS) or sigmoid (DNAL)."
+    ),
+    budget_gflops: float | None = typer.Option(
+        None,
+        "--budget-gflops",
+        help="FLOPs budget in GFLOPs at the search resolution "
+        "(default: 40% of the supernet there).",
+    ),
+    resolution: str | None = typer.Option(None, "--resolution", help="Input HxW (default 64x64)."),
+    steps: int | None = typer.Option(None, "--steps", help="Search steps (default 30)."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Search epochs (instead of steps)."),
+    batch_size: int | None = typer.Option(
+        None, "--batch-size", help="Batch per process (default 4)."
+    ),
+    seed: int | None = typer.Option(None, "--seed", help="Seed (default 0)."),
+    impl: str | None = typer.Option(
+        None, "--impl", help="Supernet layers: fast (default, fused) or naive."
+    ),
+    resume: bool = RESUME_OPTION,
+    restart: bool = RESTART_OPTION,
+    data: Path | None = DATA_OPTION,
+    layout: str | None = LAYOUT_OPTION,
+    objects: list[int] | None = OBJECT_OPTION,
+    split: str | None = SPLIT_OPTION,
+    subset: float | None = SUBSET_OPTION,
+    sets: list[str] | None = SET_OPTION,
+    progress: bool | None = PROGRESS_OPTION,
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Search the gated supernet on synthetic, folder, BOP or SPEED+ data (--data,
+    --layout); write the run directory."""
+    from archtools.search.config import build_search_config as build
+    from archtools.search.trainer import run_search
+
+    flags = {
+        "data": data_block(data, layout, objects, split, subset),
+        "gate": gate,
+        "budget_gflops": budget_gflops,
+        "batch_size": batch_size,
+        "seed": seed,
+        "impl": impl,
+    }
+    over = _overrides(resolution, steps, epochs, sets, progress, **flags)
+    cfg = _merged(build, out, config, over, resume)
+    result = run_search(cfg, out, resume=resume, restart=restart)
+    _note(result.note)
+    if _is_main():
+        s = result.summary
+        rows = [[i, ", ".join(lay)] for i, lay in enumerate(result.spec.layers)]
+        rows.append(["fusion", result.spec.fusion])
+        emit(
+            Output(
+                data=s,
+                tables=[Table(["layer", "kept"], rows, title="final_spec.json")],
+                summary=[
+                    ("run", str(out)),
+                    ("gate", s["gate"]),
+                    ("steps", f"{s['steps_done']} / {s['steps_total']}"),
+                    ("budget (GFLOPs)", f"{s['budget_gflops']:.6g}"),
+                    ("expected (GFLOPs)", f"{s['final']['flops_expected_gflops']:.6g}"),
+                    ("final spec (GFLOPs)", f"{s['final']['spec_gflops']:.6g}"),
+                    ("active candidates", str(s["final"]["active_candidates"])),
+                    ("wall (s)", f"{s['wall_s']:.1f}"),
+                ],
+            ),
+            fmt,
+        )
+
+
+@app.command("train")
+def train(
+    spec_path: Path = typer.Argument(..., metavar="SPEC", help="Spec JSON of the network."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt at the end)."),
+    config: Path | None = CONFIG_OPTION,
+    resolution: str | None = typer.Option(
+        None, "--resolution", help="Input HxW (default: the spec's)."
+    ),
+    steps: int | None = typer.Option(None, "--steps", help="Training steps (default 30)."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Epochs (instead of steps)."),
+    batch_size: int | None = typer.Option(None, "--batch-size", help="Batch per process."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed."),
+    resume: bool = RESUME_OPTION,
+    restart: bool = RESTART_OPTION,
+    data: Path | None = DATA_OPTION,
+    layout: str | None = LAYOUT_OPTION,
+    objects: list[int] | None = OBJECT_OPTION,
+    split: str | None = SPLIT_OPTION,
+    subset: float | None = SUBSET_OPTION,
+    sets: list[str] | None = SET_OPTION,
+    progress: bool | None = PROGRESS_OPTION,
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Train the discrete network of SPEC on the search's data; write model.pt."""
+    from archtools.search.config import build_train_config as build
+    from archtools.search.train import train_network
+    from archtools.spec import load_spec
+
+    spec = load_spec(spec_path)
+    flags = {"batch_size": batch_size, "seed": seed,
+             "data": data_block(data, layout, objects, split, subset)}  # fmt: skip
+    over = _overrides(resolution, steps, epochs, sets, progress, **flags)
+    base = {"height": spec.input.height, "width": spec.input.width, "keypoints": spec.keypoints}
+    cfg = _merged(build, out, config, over, resume, base=base)
+    result = train_network(spec, cfg, out, resume=resume, restart=restart)
+    _note(result.note)
+    if _is_main():
+        s = result.summary
+        emit(
+            Output(
+                data=s,
+                summary=[
+                    ("run", str(out)),
+                    ("spec", s["spec"]),
+                    ("GFLOPs", f"{s['gflops']:.6g}"),
+                    ("steps", f"{s['steps_done']} / {s['steps_total']}"),
+                    ("validation loss", f"{result.loss_val:.6g}"),
+                    ("model", str(out / "model.pt")),
+                ],
+            ),
+            fmt,
+        )

@@ -3,8 +3,9 @@
 A search checkpoint is a dict of tensors and plain values only (so that ``weights_only`` loads
 it): ``format``, ``state_dict`` (the supernet's), ``arch`` (``alpha``, ``fusion_alpha``),
 ``optimizers`` and ``scalers`` (their ``state_dict()``), ``step``, ``epoch``, ``rng`` (torch,
-CUDA, numpy and Python generator states as tensors and lists), ``config`` (the resolved config)
-and ``spec`` (the discretised architecture at that step, as a spec dict).
+numpy and Python generator states as tensors and lists, and the CUDA generator state of every
+rank), ``config`` (the resolved config) and ``spec`` (the discretised architecture at that
+step, as a spec dict).
 
 A trained discrete network is saved for ``archtools eval`` as ``{"format", "state_dict",
 "spec", "config", "step", ...}`` in the same way.
@@ -30,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from archtools.errors import ArchtoolsError
 from archtools.io import atomic_open
@@ -40,13 +42,18 @@ CHECKPOINT_DIR = "checkpoints"
 LAST_NAME = "last.pt"
 
 
-def rng_state() -> dict[str, Any]:
-    """Every random generator's state, as tensors and lists (``weights_only``-safe)."""
+def rng_state(cuda: list[Tensor] | None = None) -> dict[str, Any]:
+    """Every random generator's state, as CPU tensors and lists (``weights_only``-safe).
+
+    Args:
+        cuda: the CUDA generator state of each rank's device, in rank order (empty or None on
+            the CPU); see :func:`set_rng_state`.
+    """
     np_state: tuple[Any, ...] = tuple(np.random.get_state())
     py_state = random.getstate()
     return {
         "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "cuda": [t.cpu() for t in cuda or []],
         "numpy": {
             "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
             "pos": int(np_state[2]),
@@ -57,13 +64,21 @@ def rng_state() -> dict[str, Any]:
     }
 
 
-def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore :func:`rng_state` (CUDA states only where CUDA is available)."""
-    torch.set_rng_state(state["torch"])
-    if state.get("cuda") and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+def set_rng_state(
+    state: dict[str, Any], cuda_device: torch.device | None = None, rank: int = 0
+) -> None:
+    """Restore :func:`rng_state`, wherever its tensors were loaded to.
+
+    The torch and numpy states are moved to the CPU first (``torch.set_rng_state`` takes a CPU
+    byte tensor only); the CUDA state of ``rank`` goes to ``cuda_device`` when one is given and
+    the checkpoint holds it.
+    """
+    torch.set_rng_state(state["torch"].detach().to("cpu", torch.uint8))
+    cuda = state.get("cuda") or []
+    if cuda_device is not None and cuda_device.type == "cuda" and rank < len(cuda):
+        torch.cuda.set_rng_state(cuda[rank].detach().to("cpu", torch.uint8), cuda_device)
     n = state["numpy"]
-    keys = n["keys"].numpy().astype(np.uint32)
+    keys = n["keys"].detach().cpu().numpy().astype(np.uint32)
     np.random.set_state(("MT19937", keys, n["pos"], n["has_gauss"], n["cached_gaussian"]))
     version, internal, gauss = state["python"]
     random.setstate((version, tuple(internal), gauss))
@@ -78,7 +93,10 @@ def save_checkpoint(obj: dict[str, Any], path: str | os.PathLike[str]) -> None:
 def load_checkpoint(
     path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
-    """``torch.load(path, weights_only=True)``.
+    """``torch.load(path, weights_only=True)``, to the CPU unless ``map_location`` says otherwise.
+
+    The training loop loads to the CPU and moves each part where it belongs
+    (:mod:`archtools.search.loop`).
 
     Raises:
         ArchtoolsError: missing or unreadable file, or one that is not a checkpoint dict.

@@ -20,9 +20,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from archtools.search.checkpoint import last_checkpoint_path
 from archtools.search.config import build_search_config
-from archtools.search.trainer import RUN_FILES, SearchResult, run_search
+from archtools.search.rundir import clear_run
+from archtools.search.trainer import SearchResult, run_search
+
+__all__ = ["DEMO_CANDIDATES", "DEMO_SETTINGS", "DEMO_STEPS", "clear_run", "run_demo_search"]
 
 DEMO_CANDIDATES = ("k3_e1_g3", "k3_e3_g5", "k5_e6_g3", "skip")
 """Cheap, middle and dear blocks, and skip: a space where the budget forces real choices."""
@@ -47,16 +49,6 @@ DEMO_SETTINGS: dict[str, Any] = {
 """The demo's config beyond the defaults (see the module docstring for why)."""
 
 
-def clear_run(run_dir: str | Path) -> None:
-    """Remove the files a search writes (and only those) from ``run_dir``."""
-    run = Path(run_dir)
-    for p in (*(run / n for n in RUN_FILES), last_checkpoint_path(run)):
-        p.unlink(missing_ok=True)
-    ck = last_checkpoint_path(run).parent
-    if ck.is_dir() and not any(ck.iterdir()):
-        ck.rmdir()
-
-
 def run_demo_search(
     out_dir: str | Path,
     steps: int = DEMO_STEPS,
@@ -71,7 +63,8 @@ def run_demo_search(
 
     Args:
         out_dir: the run directory to write; a previous run there is replaced when
-            ``overwrite`` (only the files a search writes are removed).
+            ``overwrite`` (``restart``: only the files a run writes are removed, under the
+            run's lock).
         steps: search steps (each a weights step and an architecture step).
         gate: ``polarized``, ``softmax`` or ``sigmoid``.
         seed: the run's seed.
@@ -87,6 +80,4 @@ def run_demo_search(
         {"steps": steps, "gate": gate, "seed": seed, "progress": progress, **overrides},
         source="demo",
     )
-    if overwrite:
-        clear_run(out_dir)
-    return run_search(cfg, out_dir)
+    return run_search(cfg, out_dir, restart=overwrite)

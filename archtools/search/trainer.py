@@ -5,28 +5,28 @@ Each global step ``s``:
 1. **weights**: a train batch, the task loss, AdamW on the network's weights (lr 1e-3);
 2. **architecture**: a validation batch, ``task loss + lambda * ReLU(FLOPs_total - budget)``
    with FLOPs_total the analytic expected FLOPs under the live gate weights and the fusion's
-   Gumbel-softmax sample, AdamW on the alphas (cosine lr 1e-2 -> 1e-4).
+   Gumbel-softmax sample, AdamW on the alphas (cosine lr 1e-2 -> 1e-4). Only the alphas'
+   gradients are computed (``torch.autograd.grad``); under DDP only they are averaged.
 
-Both with gradient clipping at norm 1.0 and, on CUDA, AMP with dynamic loss scaling. After
-the architecture update, with ``prune`` on (the default), a
-:class:`~archtools.search.prune.CandidatePruner` counts the candidates whose weight is below
-``prune_threshold``; one closed for ``prune_patience`` consecutive steps is pruned for good: its
-weight is 0 from then on (in the layer's sum, the expected-FLOPs term and the trace's ``weight``
-column, which SPEC section 8 defines as what the layer multiplies the output by; its ``alpha``
-is still logged), and the fast layers stop running it. The pruner's state is checkpointed. The
-schedules (eps, lambda, lr, tau) are functions of the step; batches come from a stateless
-seeded order; so a run is reproducible from its seed on a CPU and a resumed run continues as if
-never stopped. Under ``torchrun`` the supernet is wrapped in DistributedDataParallel (gradients
-of weights and alphas averaged over the ranks), every ``sync_check_every`` steps and at every
-checkpoint the alphas are compared across ranks (a difference stops the run), and rank 0 alone
-writes the run directory.
+Both with gradient clipping at norm 1.0 and the config's AMP. After the architecture update,
+with ``prune`` on (the default), a :class:`~archtools.search.prune.CandidatePruner` counts the
+candidates whose weight is below ``prune_threshold``; one closed for ``prune_patience``
+consecutive steps is pruned for good: its weight is 0 from then on (in the layer's sum, the
+expected-FLOPs term and the trace's ``weight`` column, which SPEC section 8 defines as what the
+layer multiplies the output by; its ``alpha`` is still logged), and the fast layers stop running
+it. The pruner's state is checkpointed. The schedules (eps, lambda, lr, tau) are functions of
+the step; batches come from a stateless seeded order; so a run is reproducible from its seed on
+a CPU and a resumed run continues as if never stopped. Under ``torchrun`` the supernet is
+wrapped in DistributedDataParallel for the weights step, every ``sync_check_every`` steps and
+at every checkpoint the alphas are compared across ranks (a difference stops the run), and
+rank 0 alone writes the run directory.
 
-Run directory: ``config.yaml`` (resolved), ``gates.csv`` and ``scalars.csv``
-(:mod:`archtools.search.trace`), ``checkpoints/last.pt`` (atomic), ``final_spec.json`` and
-``run.json`` (a summary: status, steps, timing, budget, final FLOPs, world size).
-
-A NaN or infinite loss stops the run with an :class:`~archtools.errors.ArchtoolsFailure`
-naming the step; ``checkpoints/last.pt`` is left as it was (the last good one).
+The trace values of a step stay on the device; every ``log_every`` steps they are copied off
+it at once and written (:mod:`archtools.search.trace`). Run directory: ``config.yaml``
+(resolved), ``gates.csv`` and ``scalars.csv``, ``checkpoints/last.pt`` (atomic),
+``final_spec.json`` and ``run.json`` (a summary: status, steps, timing, budget, final FLOPs,
+world size). Set-up, AMP, the non-finite stop, checkpoints, resume and SIGTERM are the shared
+loop's (:mod:`archtools.search.loop`).
 
 Example:
     >>> from archtools.search.config import build_search_config
@@ -37,8 +37,6 @@ Example:
 
 from __future__ import annotations
 
-import json
-import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,35 +45,39 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
-from archtools.errors import ArchtoolsError, ArchtoolsFailure
 from archtools.flops import GFLOP, arch_cost, space_costs
-from archtools.io import atomic_write_text
 from archtools.nn.fused.layer import FastMixedLayer
-from archtools.search.prune import CandidatePruner
 from archtools.nn.supernet import Supernet
-from archtools.search.checkpoint import (
-    SEARCH_FORMAT,
-    last_checkpoint_path,
-    load_checkpoint,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-)
+from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
 from archtools.search.data import BatchOrder, config_splits
 from archtools.search.discretize import supernet_spec
+from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
+from archtools.search.prune import CandidatePruner
+from archtools.search.rundir import FINAL_SPEC_NAME, RUN_FILES, RUN_FORMAT, RUN_NAME
 from archtools.search.runtime import Runtime
 from archtools.search.schedules import Schedule, SearchSchedules
 from archtools.search.trace import GATES_NAME, SCALARS_NAME, TraceWriter, truncate_csv
-from archtools.spec import ArchSpec, save_spec, spec_to_dict
+from archtools.spec import ArchSpec, load_spec, save_spec, spec_to_dict
 
-FINAL_SPEC_NAME = "final_spec.json"
-RUN_NAME = "run.json"
-RUN_FORMAT = "archtools.run/1"
-RUN_FILES = (CONFIG_NAME, GATES_NAME, SCALARS_NAME, FINAL_SPEC_NAME, RUN_NAME)
+__all__ = [
+    "FINAL_SPEC_NAME",
+    "RUN_FILES",
+    "RUN_FORMAT",
+    "RUN_NAME",
+    "Search",
+    "SearchResult",
+    "run_search",
+    "schedules_of",
+    "seed_everything",
+]
+
+# the device values of a step, in the order they are packed for the one copy off the device
+_ARRAYS = ("alpha", "weights", "fusion_alpha", "fusion_probs")
+_VALUES = ("loss_task", "loss_flops", "flops_expected", "loss_train", "loss_total")
+_VALUES2 = ("flops_mean", "active", "grad_norm_weights", "grad_norm_arch")
 
 
 @dataclass
@@ -86,11 +88,13 @@ class SearchResult:
         run_dir: the run directory.
         spec: the discretised architecture (also in ``final_spec.json``).
         summary: the ``run.json`` contents.
+        note: a remark for the user (e.g. that a resumed run was already complete).
     """
 
     run_dir: Path
     spec: ArchSpec
     summary: dict[str, Any]
+    note: str | None = None
 
 
 def schedules_of(cfg: SearchConfig) -> SearchSchedules:
@@ -104,36 +108,7 @@ def schedules_of(cfg: SearchConfig) -> SearchSchedules:
     )
 
 
-def seed_everything(seed: int) -> None:
-    """Seed torch, numpy and Python's generators."""
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-def check_run_dir(run_dir: Path, resume: bool) -> None:
-    """Refuse to start over an existing run, or to resume a directory without a checkpoint.
-
-    Raises:
-        ArchtoolsError: naming the directory and what to do.
-    """
-    if resume:
-        if not last_checkpoint_path(run_dir).is_file():
-            raise ArchtoolsError("nothing to resume: no checkpoints/last.pt", where=str(run_dir))
-        return
-    found = [n for n in (*RUN_FILES, "checkpoints") if (run_dir / n).exists()]
-    if found:
-        raise ArchtoolsError(
-            f"already holds a run ({', '.join(found)}): pass --resume, or another --out",
-            where=str(run_dir),
-        )
-
-
-def _finite(x: Tensor) -> bool:
-    return bool(torch.isfinite(x.detach()).all())
-
-
-class Search:
+class Search(RunLoop):
     """One search run (see the module docstring); :meth:`run` does the work.
 
     Args:
@@ -141,7 +116,12 @@ class Search:
         run_dir: the run directory.
         resume: continue from ``checkpoints/last.pt``.
         runtime: device and processes (default: :meth:`Runtime.create` from the config).
+        restart: discard a previous run in ``run_dir`` and start over.
+        hooks: test-only callbacks (:class:`~archtools.search.loop.Hooks`).
     """
+
+    kind = "search"
+    checkpoint_format = SEARCH_FORMAT
 
     def __init__(
         self,
@@ -149,51 +129,53 @@ class Search:
         run_dir: str | Path,
         resume: bool = False,
         runtime: Runtime | None = None,
+        *,
+        restart: bool = False,
+        hooks: Hooks | None = None,
     ) -> None:
-        self.cfg = cfg = config.resolved()
-        self.run_dir = Path(run_dir)
-        self.resume = resume
-        self.t0 = time.perf_counter()
-        self.rt = runtime or Runtime.create(cfg.device, cfg.amp)
+        cfg = config.resolved()
+        rt = runtime or Runtime.create(cfg.device, cfg.amp)
+        super().__init__(cfg, run_dir, rt, hooks)
+        self.cfg: SearchConfig = cfg
         assert cfg.budget_gflops is not None
         self.budget = float(cfg.budget_gflops)
-        if cfg.num_threads is not None:
-            torch.set_num_threads(cfg.num_threads)
-        check_run_dir(self.run_dir, resume)
-        self.rt.barrier()  # every rank has looked before rank 0 writes
-        seed_everything(cfg.seed)
+        self.start(resume, restart)
+        try:
+            self._build()
+            self.begin()
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _build(self) -> None:
+        cfg, rt = self.cfg, self.rt
         self.train, self.val = config_splits(cfg)
-        rt = self.rt
         self.train_order = BatchOrder(len(self.train), cfg.batch_size, cfg.seed, rt.rank, rt.world)
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
-        self.supernet = Supernet(
+        sn = Supernet(
             cfg.keypoints,
             cfg.space(),
             gate=cfg.gate,
             alpha_init=cfg.alpha_init,
             impl=cfg.impl,
             activations=cfg.activations,
-        ).to(rt.device)
+        )
+        self.held = sn.mask.clone()  # CPU copies: what the trace holds
+        self.fusion_held = sn.fusion_mask.clone()
+        self.supernet: Supernet = self.to_device(sn)  # type: ignore[assignment]
         if cfg.compile:  # each fast layer compiled on its own (recompiled when pruned)
             for layer in self.supernet.net.layers:
                 if isinstance(layer, FastMixedLayer):
                     layer.compile()
-        self.model: nn.Module = self.supernet
         self.pruner: CandidatePruner | None = None
         if cfg.prune:
-            self.pruner = CandidatePruner(
-                self.supernet.mask.cpu(), cfg.prune_threshold, cfg.prune_patience
-            )
-        if rt.world > 1:
-            ids = [rt.device.index] if rt.device.type == "cuda" else None
-            # pruned fast blocks leave parameters unused (the same ones on every rank: the
-            # alphas are kept equal); DDP must then look for them in each backward pass
-            unused = self.pruner is not None and cfg.impl == "fast"
-            self.model = nn.parallel.DistributedDataParallel(
-                self.supernet, device_ids=ids, find_unused_parameters=unused
-            )
+            self.pruner = CandidatePruner(self.held, cfg.prune_threshold, cfg.prune_patience)
+        # pruned fast blocks leave parameters unused (the same ones on every rank: the alphas
+        # are kept equal); DDP must then look for them in each backward pass
+        unused = self.pruner is not None and cfg.impl == "fast"
+        self.model: nn.Module = self.wrap_ddp(self.supernet, find_unused=unused)
         costs = space_costs(cfg.height, cfg.width, cfg.keypoints, cfg.convention)
         self.flops = FlopsTerm(costs)
         sn = self.supernet
@@ -203,30 +185,19 @@ class Search:
         self.opt_a = torch.optim.AdamW(
             sn.arch_parameters(), lr=cfg.lr_arch_start, weight_decay=cfg.arch_weight_decay
         )
-        self.scaler_w, self.scaler_a = rt.grad_scaler(), rt.grad_scaler()
-        self.step = 0
-        self.wall_before = 0.0
+        self.scaler_w, self.scaler_a = self.rt.grad_scaler(), self.rt.grad_scaler()
         self.sync_checks = 0
-        self.resumed_from: list[int] = []
-        if resume:
-            self._load()
+        self.pending: list[dict[str, Any]] = []
+        self.last_row: dict[str, Any] = {}
         self.writer: TraceWriter | None = None
-        if rt.is_main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            save_config(cfg, self.run_dir / CONFIG_NAME)
-            if resume:
-                for name in (GATES_NAME, SCALARS_NAME):
-                    truncate_csv(self.run_dir / name, self.step)
-            self.writer = TraceWriter(
-                self.run_dir, sn.mask.cpu().numpy(), sn.fusion_mask.cpu().numpy()
-            )
-        self.rt.barrier()
+        held = self.held.to(sn.alpha.device)
+        self._held_dev = held
 
     # -- checkpoints -------------------------------------------------------------------------
-    def _state(self, epoch: int) -> dict[str, Any]:
+    def build_state(self, epoch: int) -> dict[str, Any]:
+        """The supernet, alphas, optimisers, scalers, pruner and the spec at this step."""
         sn = self.supernet
         return {
-            "format": SEARCH_FORMAT,
             "state_dict": sn.state_dict(),
             "arch": {
                 "alpha": sn.alpha.detach().cpu(),
@@ -234,117 +205,115 @@ class Search:
             },
             "optimizers": {"weights": self.opt_w.state_dict(), "arch": self.opt_a.state_dict()},
             "scalers": {"weights": self.scaler_w.state_dict(), "arch": self.scaler_a.state_dict()},
-            "step": self.step,
-            "epoch": epoch,
-            "wall_s": self.wall_before + time.perf_counter() - self.t0,
-            "resumed_from": list(self.resumed_from),
-            "rng": rng_state(),
             "pruner": None if self.pruner is None else self.pruner.state_dict(),
-            "config": self.cfg.to_dict(),
             "spec": spec_to_dict(self.spec()),
         }
 
-    def _load(self) -> None:
-        ck = load_checkpoint(last_checkpoint_path(self.run_dir), map_location=self.rt.device)
-        if ck.get("format") != SEARCH_FORMAT:
-            raise ArchtoolsError(
-                "not a search checkpoint", where=str(last_checkpoint_path(self.run_dir))
-            )
+    def restore_state(self, ck: dict[str, Any]) -> None:
+        """Weights into the supernet, optimiser state onto its parameters, the pruner's masks."""
         self.supernet.load_state_dict(ck["state_dict"])
         self.opt_w.load_state_dict(ck["optimizers"]["weights"])
         self.opt_a.load_state_dict(ck["optimizers"]["arch"])
         self.scaler_w.load_state_dict(ck["scalers"]["weights"])
         self.scaler_a.load_state_dict(ck["scalers"]["arch"])
         if self.pruner is not None and ck.get("pruner") is not None:
-            self.pruner.load_state_dict(ck["pruner"])
-            self.supernet.set_live(self.pruner.live)
-        self.step = int(ck["step"])
-        self.wall_before = float(ck.get("wall_s", 0.0))
-        self.resumed_from = [*ck.get("resumed_from", []), self.step]
-        set_rng_state({**ck["rng"], "torch": ck["rng"]["torch"].cpu()})
+            self.pruner.load_state_dict(
+                {k: v.cpu() if isinstance(v, Tensor) else v for k, v in ck["pruner"].items()}
+            )
+            self.supernet.set_live(self.pruner.live)  # moved to the supernet's device there
 
-    def _checkpoint(self, epoch: int) -> None:
-        self._sync_check()
-        if self.rt.is_main:
-            assert self.writer is not None
-            self.writer.sync()  # the trace reaches this step before the checkpoint says so
-            save_checkpoint(self._state(epoch), last_checkpoint_path(self.run_dir))
+    def open_outputs(self, resume: bool) -> None:
+        """``config.yaml`` and the trace writer (the trace cut back to the checkpoint)."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        save_config(self.cfg, self.run_dir / CONFIG_NAME)
+        if resume:
+            for name in (GATES_NAME, SCALARS_NAME):
+                truncate_csv(self.run_dir / name, self.step)
+        self.writer = TraceWriter(self.run_dir, self.held.numpy(), self.fusion_held.numpy())
+
+    def sync_outputs(self) -> None:
+        """fsync the trace."""
+        if self.writer is not None:
+            self.writer.sync()
+
+    def close_outputs(self) -> None:
+        """Close the trace."""
+        if self.writer is not None:
+            self.writer.close()
+
+    def between(self, s: int, at_checkpoint: bool) -> None:
+        """Compare the alphas across ranks every ``sync_check_every`` steps and at checkpoints."""
+        if at_checkpoint or s % self.cfg.sync_check_every == 0:
+            self._sync_check()
 
     def _sync_check(self) -> None:
         self.rt.check_same(self.supernet.arch_parameters(), "architecture parameters")
         self.sync_checks += 1
 
-    # -- one step ----------------------------------------------------------------------------
-    def _stop_if_bad(self, loss: Tensor, what: str) -> None:
-        if self.rt.any_rank(not _finite(loss)):
-            ck = last_checkpoint_path(self.run_dir)
-            kept = (
-                f"the last good checkpoint is {ck}"
-                if ck.is_file()
-                else "no checkpoint was written yet"
-            )
-            message = (
-                f"non-finite loss ({float(loss.detach()):.4g}) in the {what} at step "
-                f"{self.step + 1}: the run stopped; {kept}"
-            )
-            self._write_summary("failed", failure=message)
-            raise ArchtoolsFailure(message)
+    def epoch_of(self, step: int) -> int:
+        """The epoch of a step."""
+        return self.train_order.epoch_of(step)
 
-    def _weights_step(self, s: int) -> tuple[float, float]:
+    # -- one step ----------------------------------------------------------------------------
+    def _weights_step(self, s: int) -> tuple[Tensor, Tensor]:
         cfg = self.cfg
         x, y, vis = self.train.batch(self.train_order.indices(s), self.rt.device)
-        if cfg.fault_nan_at_step == s:
-            x = x * float("nan")
+        x = self.inputs(s, "weights", x)
         self.opt_w.zero_grad(set_to_none=True)
         self.opt_a.zero_grad(set_to_none=True)
         with self.rt.autocast():
             out = self.model(x)
         loss = heatmap_loss(out, y, vis, cfg.task_loss)
-        self._stop_if_bad(loss, "weights step")
+        self.watch(s, "weights step", loss)
         self.scaler_w.scale(loss).backward()
         self.scaler_w.unscale_(self.opt_w)
         norm = nn.utils.clip_grad_norm_(list(self.supernet.weight_parameters()), cfg.grad_clip)
         self.scaler_w.step(self.opt_w)
         self.scaler_w.update()
-        return float(loss.detach()), float(norm)
+        return loss.detach(), norm.detach()
 
     def _arch_step(self, s: int, lam: float) -> dict[str, Any]:
         cfg, sn = self.cfg, self.supernet
         x, y, vis = self.val.batch(self.val_order.indices(s), self.rt.device)
+        x = self.inputs(s, "arch", x)
         self.opt_w.zero_grad(set_to_none=True)
         self.opt_a.zero_grad(set_to_none=True)
         before = {
-            "alpha": sn.alpha.detach().float().cpu().numpy().copy(),
-            "fusion_alpha": sn.fusion_alpha.detach().float().cpu().numpy().copy(),
+            "alpha": sn.alpha.detach().float().clone(),
+            "fusion_alpha": sn.fusion_alpha.detach().float().clone(),
         }
         p = sn.fusion_weights(sample=True)
         with self.rt.autocast():
-            out = self.model(x, fusion_weights=p)
+            out = sn(x, fusion_weights=p)  # not through DDP: only the alphas' gradients
         task = heatmap_loss(out, y, vis, cfg.task_loss)
         w = sn.candidate_weights()
         flops = self.flops(w, p)
         hinge = flops_penalty(flops, self.budget, lam, cfg.flops_unit)
         loss = task + hinge
-        self._stop_if_bad(loss, "architecture step")
+        self.watch(s, "architecture step", loss)
         with torch.no_grad():
             probs = sn.fusion_probs()
-            mean = float(self.flops(w, probs))
-        self.scaler_a.scale(loss).backward()
+            mean = self.flops(w, probs)
+        params = sn.arch_parameters()
+        grads = torch.autograd.grad(self.scaler_a.scale(loss), params)
+        self.rt.mean_(list(grads))
+        for prm, g in zip(params, grads, strict=True):
+            prm.grad = g
         self.scaler_a.unscale_(self.opt_a)
-        norm = nn.utils.clip_grad_norm_(sn.arch_parameters(), cfg.grad_clip)
+        norm = nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         self.scaler_a.step(self.opt_a)
         self.scaler_a.update()
         self._prune()
         return {
             **before,
-            "weights": w.detach().float().cpu().numpy(),
-            "fusion_probs": probs.detach().float().cpu().numpy(),
-            "loss_task": float(task.detach()),
-            "loss_flops": float(hinge.detach()),
-            "loss_total": float(loss.detach()),
-            "flops_expected": float(flops.detach()),
-            "flops_mean": mean,
-            "grad_norm_arch": float(norm),
+            "weights": w.detach().float(),
+            "fusion_probs": probs.detach().float(),
+            "loss_task": task.detach(),
+            "loss_flops": hinge.detach(),
+            "loss_total": loss.detach(),
+            "flops_expected": flops.detach(),
+            "flops_mean": mean.detach(),
+            "grad_norm_arch": norm.detach(),
         }
 
     def _prune(self) -> None:
@@ -356,12 +325,18 @@ class Search:
         if self.pruner.update(w):
             self.supernet.set_live(self.pruner.live)
 
-    def train_step(self, s: int) -> dict[str, Any]:
-        """Search step ``s`` (1-based): a weights step, an architecture step, the trace rows.
+    def _active(self) -> Tensor:
+        """Candidates the current discretisation keeps (on the device; :mod:`.discretize`)."""
+        sn = self.supernet
+        if sn.gate.selection == "argmax":
+            return torch.tensor(sn.mask.shape[0], device=sn.alpha.device)
+        with torch.no_grad():
+            w = sn.candidate_weights().detach().double()
+        keep = (w >= self.cfg.threshold) & self._held_dev
+        return keep.sum(dim=1).clamp(min=1).sum()
 
-        Returns:
-            The step's scalar row (``scalars.csv`` columns but step, epoch and eps).
-        """
+    def run_step(self, s: int) -> None:
+        """Search step ``s`` (1-based): a weights step and an architecture step, values kept."""
         sched = self.schedules.at(s, self.total)
         sn = self.supernet
         sn.eps, sn.tau = sched["eps"], sched["tau"]
@@ -371,34 +346,84 @@ class Search:
         loss_train, norm_w = self._weights_step(s)
         arch = self._arch_step(s, sched["lambda"])
         self.step = s
-        active = sum(len(lay) for lay in self.spec().layers)
-        scalars = {
-            "loss_task": arch["loss_task"],
-            "loss_flops": arch["loss_flops"],
-            "lambda": sched["lambda"],
-            "flops_expected": arch["flops_expected"],
-            "lr_weights": self.opt_w.param_groups[0]["lr"],
-            "lr_arch": sched["lr_arch"],
-            "loss_train": loss_train,
-            "loss_total": arch["loss_total"],
-            "flops_mean": arch["flops_mean"],
-            "tau": sched["tau"],
-            "active": active,
-            "grad_norm_weights": norm_w,
-            "grad_norm_arch": arch["grad_norm_arch"],
+        self.pending.append(
+            {
+                **arch,
+                "step": s,
+                "epoch": self.train_order.epoch_of(s),
+                "lambda": sched["lambda"],
+                "lr_weights": self.opt_w.param_groups[0]["lr"],
+                "lr_arch": sched["lr_arch"],
+                "tau": sched["tau"],
+                "eps": sn.gate.logged_eps(sched["eps"]),
+                "loss_train": loss_train,
+                "grad_norm_weights": norm_w,
+                "active": self._active(),
+            }
+        )
+
+    def flush(self, upto: int) -> None:
+        """Copy the kept values of the steps up to ``upto`` off the device once; write them."""
+        rows = [r for r in self.pending if r["step"] <= upto]
+        self.pending = []
+        if not rows:
+            return
+        keys = (*_ARRAYS, *_VALUES, *_VALUES2)
+        flat = (
+            torch.cat([r[k].detach().reshape(-1).to(torch.float64) for r in rows for k in keys])
+            .cpu()
+            .numpy()
+        )
+        sizes = [int(rows[0][k].numel()) for k in keys]
+        offset = 0
+        for r in rows:
+            got: dict[str, Any] = {}
+            for k, n in zip(keys, sizes, strict=True):
+                got[k] = flat[offset : offset + n]
+                offset += n
+            arrays = {k: got[k].astype(np.float32).reshape(r[k].shape) for k in _ARRAYS}
+            scalars = {
+                "loss_task": float(got["loss_task"][0]),
+                "loss_flops": float(got["loss_flops"][0]),
+                "lambda": r["lambda"],
+                "flops_expected": float(got["flops_expected"][0]),
+                "lr_weights": r["lr_weights"],
+                "lr_arch": r["lr_arch"],
+                "loss_train": float(got["loss_train"][0]),
+                "loss_total": float(got["loss_total"][0]),
+                "flops_mean": float(got["flops_mean"][0]),
+                "tau": r["tau"],
+                "active": int(got["active"][0]),
+                "grad_norm_weights": float(got["grad_norm_weights"][0]),
+                "grad_norm_arch": float(got["grad_norm_arch"][0]),
+            }
+            self.last_row = scalars
+            if self.writer is not None:
+                self.writer.write_step(
+                    r["step"], r["epoch"], eps=r["eps"], scalars=scalars, **arrays
+                )
+
+    def train_step(self, s: int) -> dict[str, Any]:
+        """Search step ``s`` with its trace rows written at once (what a benchmark times).
+
+        Returns:
+            The step's scalar row (``scalars.csv`` columns but step, epoch and eps).
+        """
+        self.run_step(s)
+        self.losses = []
+        self.flush(s)
+        return self.last_row
+
+    def postfix(self) -> dict[str, Any]:
+        """Loss, expected GFLOPs and active candidates of the last flushed step."""
+        r = self.last_row
+        if not r:
+            return {}
+        return {
+            "loss": f"{r['loss_total']:.4f}",
+            "gflops": f"{r['flops_mean']:.4f}",
+            "active": r["active"],
         }
-        if self.writer is not None:
-            self.writer.write_step(
-                s,
-                self.train_order.epoch_of(s),
-                alpha=arch["alpha"],
-                weights=arch["weights"],
-                fusion_alpha=arch["fusion_alpha"],
-                fusion_probs=arch["fusion_probs"],
-                eps=sn.gate.logged_eps(sched["eps"]),
-                scalars=scalars,
-            )
-        return scalars
 
     # -- the run -----------------------------------------------------------------------------
     def spec(self) -> ArchSpec:
@@ -427,15 +452,23 @@ class Search:
         with torch.no_grad():
             return float(self.flops(sn.candidate_weights(), sn.fusion_probs()))
 
-    def _write_summary(self, status: str, failure: str | None = None) -> dict[str, Any]:
+    def summary(self, status: str, failure: str | None) -> dict[str, Any]:
+        """``run.json`` of the search (module docstring)."""
         cfg = self.cfg
-        wall = self.wall_before + time.perf_counter() - self.t0
-        spec = self.spec()
         done_here = self.step - (self.resumed_from[-1] if self.resumed_from else 0)
         here = time.perf_counter() - self.t0
-        summary = {
-            "format": RUN_FORMAT,
-            "kind": "search",
+        final = None
+        if status != "failed":  # a failed run's alphas may hold the non-finite values
+            spec = self.spec()
+            gflops = arch_cost(spec.to_arch(), cfg.height, cfg.width, cfg.keypoints, cfg.convention)
+            final = {
+                "flops_expected_gflops": round(self.final_flops(), 6),
+                "spec_gflops": round(gflops.total_flops / GFLOP, 6),
+                "active_candidates": sum(len(lay) for lay in spec.layers),
+                "compact_id": spec.compact_id(),
+            }
+        sn = self.supernet
+        return {
             "status": status,
             "gate": cfg.gate,
             "budget_gflops": self.budget,
@@ -447,81 +480,53 @@ class Search:
             "world_size": self.rt.world,
             "device": str(self.rt.device),
             "amp": self.rt.amp,
-            "wall_s": round(wall, 3),
+            "wall_s": round(self.wall(), 3),
             "steps_per_s": round(done_here / here, 4) if here > 0 and done_here > 0 else None,
-            "supernet_gflops": round(
-                float(self.flops(self.supernet.mask.float(), self.supernet.fusion_mask.float())), 6
-            ),
-            "final": {
-                "flops_expected_gflops": round(self.final_flops(), 6),
-                "spec_gflops": round(
-                    arch_cost(
-                        spec.to_arch(), cfg.height, cfg.width, cfg.keypoints, cfg.convention
-                    ).total_flops
-                    / GFLOP,
-                    6,
-                ),
-                "active_candidates": sum(len(lay) for lay in spec.layers),
-                "compact_id": spec.compact_id(),
-            },
+            "supernet_gflops": round(float(self.flops(sn.mask.float(), sn.fusion_mask.float())), 6),
+            "final": final,
             "alpha_sync": {"checks": self.sync_checks, "max_abs_diff": 0.0},
             "resumed_from": self.resumed_from,
             "failure": failure,
         }
-        if self.rt.is_main:
-            atomic_write_text(self.run_dir / RUN_NAME, json.dumps(summary, indent=2) + "\n")
-        return summary
 
     def run(self) -> SearchResult:
-        """Train to ``total`` steps, checkpointing; write the final spec and ``run.json``."""
-        self.t0 = time.perf_counter()
-        cfg = self.cfg
-        self._write_summary("running")
-        bar = tqdm(
-            total=self.total,
-            initial=self.step,
-            disable=not (self.rt.is_main and cfg.progress),
-            desc=f"search {cfg.gate}",
-            dynamic_ncols=True,
-            mininterval=0.5,
-        )
-        try:
-            for s in range(self.step + 1, self.total + 1):
-                row = self.train_step(s)
-                bar.update(1)
-                bar.set_postfix(
-                    loss=f"{row['loss_total']:.4f}",
-                    gflops=f"{row['flops_mean']:.4f}",
-                    active=row["active"],
-                    refresh=False,
-                )
-                if s % cfg.sync_check_every == 0 and s % cfg.checkpoint_every != 0:
-                    self._sync_check()
-                if s % cfg.checkpoint_every == 0 or s == self.total:
-                    self._checkpoint(self.train_order.epoch_of(s))
-        finally:
-            bar.close()
-            if self.writer is not None:
-                self.writer.close()
+        """Train to ``total`` steps, checkpointing; write the final spec and ``run.json``.
+
+        A resumed run that was already complete is returned as it is, nothing written.
+        """
+        saved = self.loop(f"search {self.cfg.gate}")
+        if saved is not None:
+            spec = load_spec(self.run_dir / FINAL_SPEC_NAME)
+            note = f"the run is already complete ({self.step} steps): nothing was changed"
+            return SearchResult(self.run_dir, spec, saved, note)
         spec = self.spec()
         if self.rt.is_main:
             save_spec(spec, self.run_dir / FINAL_SPEC_NAME)
-        summary = self._write_summary("complete")
+        summary = self.write_summary("complete")
         self.rt.barrier()
         return SearchResult(self.run_dir, spec, summary)
 
 
-def run_search(config: SearchConfig, run_dir: str | Path, *, resume: bool = False) -> SearchResult:
-    """Run (or resume) a search into ``run_dir`` and return its result.
+def run_search(
+    config: SearchConfig,
+    run_dir: str | Path,
+    *,
+    resume: bool = False,
+    restart: bool = False,
+    hooks: Hooks | None = None,
+) -> SearchResult:
+    """Run (or resume, or restart) a search into ``run_dir`` and return its result.
 
     Under ``torchrun`` every process calls this; rank 0 writes the directory.
 
     Raises:
-        ArchtoolsError: a bad config, or a run directory that cannot be used.
-        ArchtoolsFailure: a non-finite loss, or alphas out of sync across ranks.
+        ArchtoolsError: a bad config, or a run directory that cannot be used (or is in use).
+        ArchtoolsFailure: a non-finite loss, alphas out of sync across ranks, or SIGTERM
+            (:class:`~archtools.search.loop.RunStopped`, after a checkpoint).
     """
     rt = Runtime.create(config.device, config.amp)
     try:
-        return Search(config, run_dir, resume=resume, runtime=rt).run()
+        search = Search(config, run_dir, resume=resume, runtime=rt, restart=restart, hooks=hooks)
+        return search.run()
     finally:
         rt.close()

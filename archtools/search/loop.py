@@ -1,0 +1,425 @@
+"""The training loop that ``archtools search`` and ``archtools train`` share.
+
+:class:`RunLoop` does what both runs do; a subclass (:class:`~archtools.search.trainer.Search`,
+:class:`~archtools.search.train.Training`) builds its model and says what one step is:
+
+- **run directory**: the run's :class:`~archtools.search.rundir.RunLock` (rank 0), the start
+  rules of :func:`~archtools.search.rundir.prepare_run_dir` (fresh, ``resume``, ``restart``);
+- **seeding** (torch, numpy, Python) and the runtime: threads, device, DDP
+  (:meth:`RunLoop.wrap_ddp`), AMP (:meth:`Runtime.autocast`, the loss scalers), the CUDA
+  settings of the config (:func:`apply_cuda_settings`, on CUDA only);
+- **the non-finite stop**: the step's losses stay on the device; every ``log_every`` steps (and
+  before every checkpoint) they are copied once, and the first non-finite one stops the run
+  with an :class:`~archtools.errors.ArchtoolsFailure` naming its step (the rows before it are
+  written, ``checkpoints/last.pt`` is left as it was: the last good one);
+- **checkpoints and resume**: ``checkpoints/last.pt`` every ``checkpoint_every`` steps and at
+  the end; a resume loads it to the CPU (``weights_only``) and moves each part explicitly: the
+  weights into the model, the optimiser state onto its parameters' device (``load_state_dict``
+  does that), the torch/numpy RNG states stay CPU tensors, each rank's CUDA RNG state goes to
+  its device. A resume of a finished run changes nothing (``RunLoop.finished``);
+- **SIGTERM** (a preempted job): the loop ends the step it is in, writes a checkpoint and stops
+  with :class:`RunStopped`; ``--resume`` continues.
+
+Test-only faults are :class:`Hooks`, an argument of the loop, never a config key.
+
+Example:
+    >>> import torch
+    >>> x = torch.ones(2)
+    >>> Hooks().batch(3, "weights", x) is x
+    True
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from archtools.errors import ArchtoolsError, ArchtoolsFailure
+from archtools.io import atomic_write_text
+from archtools.search.checkpoint import (
+    last_checkpoint_path,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from archtools.search.config import RunConfig
+from archtools.search.rundir import RUN_FORMAT, RUN_NAME, RunLock, Start, prepare_run_dir
+from archtools.search.runtime import Runtime
+
+
+class RunStopped(ArchtoolsFailure):
+    """The run was asked to stop (SIGTERM); a checkpoint of the step reached was written."""
+
+
+@dataclass
+class Hooks:
+    """Callbacks into the loop, for tests (fault injection); the defaults change nothing.
+
+    Attributes:
+        on_batch: ``(step, phase, x) -> x`` applied to each input batch (``phase``:
+            ``weights`` or ``arch`` in a search, ``train`` in a training run).
+        after_step: ``(step) -> None`` called after each step.
+    """
+
+    on_batch: Callable[[int, str, Tensor], Tensor] | None = None
+    after_step: Callable[[int], None] | None = None
+
+    def batch(self, step: int, phase: str, x: Tensor) -> Tensor:
+        """``on_batch`` applied to ``x`` (``x`` itself without one)."""
+        return x if self.on_batch is None else self.on_batch(step, phase, x)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and Python's generators."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def apply_cuda_settings(cfg: RunConfig, device: torch.device) -> None:
+    """``cudnn_benchmark`` and ``matmul_precision`` of the config, on CUDA only."""
+    if device.type != "cuda":
+        return
+    torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
+    torch.set_float32_matmul_precision(cfg.matmul_precision)
+    torch.backends.cudnn.allow_tf32 = cfg.matmul_precision != "highest"
+
+
+class _Termination:
+    """Whether SIGTERM arrived (set by the handler :func:`_on_sigterm` installs)."""
+
+    requested = False
+
+
+@contextmanager
+def _on_sigterm() -> Iterator[_Termination]:
+    flag = _Termination()
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        flag.requested = True
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: no handler can be installed
+        yield flag
+        return
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def first_bad(losses: list[tuple[int, str, Tensor]]) -> tuple[int, str, float] | None:
+    """The first ``(step, phase, value)`` whose loss is not finite, copied off the device once.
+
+    Example:
+        >>> first_bad([(1, "w", torch.tensor(1.0)), (2, "a", torch.tensor(float("inf")))])
+        (2, 'a', inf)
+    """
+    if not losses:
+        return None
+    values = torch.stack([t.detach().reshape(()).to(torch.float64) for _, _, t in losses]).cpu()
+    bad = (~torch.isfinite(values)).nonzero()
+    if len(bad) == 0:
+        return None
+    i = int(bad[0, 0])
+    return losses[i][0], losses[i][1], float(values[i])
+
+
+class RunLoop:
+    """The shared part of a run (module docstring); subclasses fill in the hooks below.
+
+    A subclass's ``__init__`` calls :meth:`start` (run directory, seeding), builds its model
+    and optimisers, then :meth:`begin` (resume, outputs). It implements :meth:`build_state`,
+    :meth:`restore_state`, :meth:`open_outputs`, :meth:`close_outputs`, :meth:`run_step`,
+    :meth:`flush`, :meth:`summary` and :meth:`result`.
+
+    Args:
+        cfg: the run's config.
+        run_dir: the run directory.
+        rt: device and processes.
+        hooks: test-only callbacks.
+    """
+
+    kind: ClassVar[str] = "run"
+    checkpoint_format: ClassVar[str] = ""
+
+    def __init__(self, cfg: RunConfig, run_dir: str | Path, rt: Runtime, hooks: Hooks | None):
+        self.cfg, self.run_dir, self.rt = cfg, Path(run_dir), rt
+        self.hooks = hooks or Hooks()
+        self.t0 = time.perf_counter()
+        self.step = 0
+        self.total = 0
+        self.wall_before = 0.0
+        self.resumed_from: list[int] = []
+        self.finished = False
+        self.lock = RunLock(self.run_dir)
+        self.how: Start = "fresh"
+        self.losses: list[tuple[int, str, Tensor]] = []
+
+    # -- set-up ------------------------------------------------------------------------------
+    def start(self, resume: bool, restart: bool) -> None:
+        """Threads and CUDA settings; rank 0 locks and checks the run directory; seeding."""
+        cfg, rt = self.cfg, self.rt
+        if cfg.num_threads is not None:
+            torch.set_num_threads(cfg.num_threads)
+        apply_cuda_settings(cfg, rt.device)
+        refused: ArchtoolsError | None = None
+        if rt.is_main:
+            try:
+                self.lock.acquire()
+                self.how = prepare_run_dir(self.run_dir, resume, restart)
+            except ArchtoolsError as exc:
+                self.lock.release()
+                refused = exc
+        if rt.any_rank(refused is not None):  # every rank waits for rank 0's look
+            raise refused or ArchtoolsError("rank 0 refused the run directory", str(self.run_dir))
+        self.how = "resume" if resume else ("restart" if restart else "fresh")
+        seed_everything(cfg.seed)
+
+    def begin(self) -> None:
+        """Resume from the checkpoint when asked; open the outputs unless the run is done."""
+        if self.how == "resume":
+            ck = load_checkpoint(last_checkpoint_path(self.run_dir))  # to the CPU
+            if ck.get("format") != self.checkpoint_format:
+                raise ArchtoolsError(
+                    f"not a {self.kind} checkpoint", where=str(last_checkpoint_path(self.run_dir))
+                )
+            self.restore(ck)
+            self.finished = self.rt.any_rank(self.step >= self.total and self._complete())
+        if not self.finished and self.rt.is_main:
+            self.open_outputs(resume=self.how == "resume")
+        self.rt.barrier()
+
+    def _complete(self) -> bool:
+        if not self.rt.is_main:
+            return False
+        try:
+            summary = json.loads((self.run_dir / RUN_NAME).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return isinstance(summary, dict) and summary.get("status") == "complete"
+
+    def wrap_ddp(self, module: nn.Module, find_unused: bool = False) -> nn.Module:
+        """``module`` in DistributedDataParallel under a process group, else itself."""
+        if self.rt.world == 1:
+            return module
+        ids = [self.rt.device.index] if self.rt.device.type == "cuda" else None
+        return nn.parallel.DistributedDataParallel(
+            module, device_ids=ids, find_unused_parameters=find_unused
+        )
+
+    def to_device(self, module: nn.Module) -> nn.Module:
+        """``module`` on the run's device (channels-last on CUDA when the config says so)."""
+        module = module.to(self.rt.device)
+        if self.rt.device.type == "cuda" and self.cfg.channels_last:
+            module = module.to(memory_format=torch.channels_last)
+        return module
+
+    def inputs(self, step: int, phase: str, x: Tensor) -> Tensor:
+        """An input batch as the model takes it (channels-last on CUDA if so configured)."""
+        if self.rt.device.type == "cuda" and self.cfg.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.hooks.batch(step, phase, x)
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def wall(self) -> float:
+        """Seconds of training so far, over every resumed part."""
+        return self.wall_before + time.perf_counter() - self.t0
+
+    def checkpoint(self, epoch: int) -> None:
+        """Write ``checkpoints/last.pt`` (rank 0; the CUDA RNG states gathered from each rank)."""
+        dev = self.rt.device
+        mine = torch.cuda.get_rng_state(dev) if dev.type == "cuda" else None
+        cuda = [t for t in self.rt.gather_objects(mine) if isinstance(t, Tensor)]
+        if not self.rt.is_main:
+            return
+        self.sync_outputs()  # the logs reach this step before the checkpoint says so
+        state = {
+            "format": self.checkpoint_format,
+            **self.build_state(epoch),
+            "step": self.step,
+            "epoch": epoch,
+            "wall_s": self.wall(),
+            "resumed_from": list(self.resumed_from),
+            "rng": rng_state(cuda),
+            "config": self.cfg.to_dict(),
+        }
+        save_checkpoint(state, last_checkpoint_path(self.run_dir))
+
+    def restore(self, ck: dict[str, Any]) -> None:
+        """Restore a checkpoint loaded anywhere: the subclass's part, then step and RNGs."""
+        self.restore_state(ck)
+        self.step = int(ck["step"])
+        self.wall_before = float(ck.get("wall_s", 0.0))
+        self.resumed_from = [*ck.get("resumed_from", []), self.step]
+        set_rng_state(ck["rng"], self.rt.device, self.rt.rank)
+
+    # -- the non-finite stop -----------------------------------------------------------------
+    def watch(self, step: int, phase: str, loss: Tensor) -> None:
+        """Keep a step's loss (on the device) for the next check."""
+        self.losses.append((step, phase, loss.detach()))
+
+    def check_finite(self) -> int | None:
+        """Check the kept losses (a collective); return the first bad step, or None."""
+        bad = first_bad(self.losses) if self.losses else None
+        self.losses = []
+        if not self.rt.any_rank(bad is not None):
+            return None
+        if bad is None:
+            raise ArchtoolsFailure("non-finite loss on another rank: the run stopped")
+        return bad[0]
+
+    def stop_nonfinite(self, step: int, phase: str, value: float) -> None:
+        """Write the failed summary and raise.
+
+        Raises:
+            ArchtoolsFailure: always, naming the step and the checkpoint kept.
+        """
+        ck = last_checkpoint_path(self.run_dir)
+        kept = (
+            f"the last good checkpoint is {ck}" if ck.is_file() else "no checkpoint was written yet"
+        )
+        what = f" in the {phase}" if phase else ""
+        message = f"non-finite loss ({value:.4g}){what} at step {step}: the run stopped; {kept}"
+        self.write_summary("failed", failure=message)
+        raise ArchtoolsFailure(message)
+
+    # -- the run -----------------------------------------------------------------------------
+    def write_summary(self, status: str, failure: str | None = None) -> dict[str, Any]:
+        """``run.json`` (rank 0 writes it); returns it."""
+        summary = {"format": RUN_FORMAT, "kind": self.kind, **self.summary(status, failure)}
+        if self.rt.is_main:
+            atomic_write_text(self.run_dir / RUN_NAME, json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def epoch_of(self, step: int) -> int:
+        """The epoch of a step (subclasses know their batch order)."""
+        raise NotImplementedError
+
+    def loop(self, desc: str) -> dict[str, Any] | None:
+        """Steps to ``total``, logging, checking and checkpointing; the lock held throughout.
+
+        Returns:
+            None when the run ran; the saved ``run.json`` when it was already finished.
+
+        Raises:
+            ArchtoolsFailure: a non-finite loss; :class:`RunStopped` after SIGTERM.
+        """
+        cfg, rt = self.cfg, self.rt
+        try:
+            if self.finished:
+                saved = json.loads((self.run_dir / RUN_NAME).read_text(encoding="utf-8"))
+                return dict(saved)
+            self.t0 = time.perf_counter()
+            self.write_summary("running")
+            bar = tqdm(
+                total=self.total,
+                initial=self.step,
+                disable=not (rt.is_main and cfg.progress),
+                desc=desc,
+                dynamic_ncols=True,
+                mininterval=0.5,
+            )
+            try:
+                with _on_sigterm() as term:
+                    for s in range(self.step + 1, self.total + 1):
+                        self.run_step(s)
+                        at_ck = s % cfg.checkpoint_every == 0 or s == self.total
+                        at_log = at_ck or s % cfg.log_every == 0
+                        if at_log:
+                            self._flush_checked(s)
+                        bar.update(1)
+                        if at_log and rt.is_main:
+                            bar.set_postfix(self.postfix(), refresh=False)
+                        self.between(s, at_ck)
+                        stop = (
+                            term.requested
+                            if rt.world == 1
+                            else (at_log and rt.any_rank(term.requested))
+                        )
+                        if stop and not at_log:
+                            self._flush_checked(s)
+                        if at_ck or stop:
+                            self.checkpoint(self.epoch_of(s))
+                        if self.hooks.after_step is not None:
+                            self.hooks.after_step(s)
+                        if stop:
+                            message = (
+                                f"stopped by SIGTERM after step {s}: checkpoint written; "
+                                "--resume continues"
+                            )
+                            self.write_summary("stopped", failure=message)
+                            raise RunStopped(message)
+            finally:
+                bar.close()
+                if rt.is_main:
+                    self.close_outputs()
+            return None
+        finally:
+            self.lock.release()
+
+    def _flush_checked(self, s: int) -> None:
+        """Check the losses kept since the last flush, write the good steps' rows."""
+        pending = list(self.losses)
+        bad = self.check_finite()
+        if bad is None:
+            self.flush(s)
+            return
+        value = next(float(t) for st, _, t in pending if st == bad and not torch.isfinite(t))
+        phase = next(p for st, p, t in pending if st == bad and not torch.isfinite(t))
+        self.flush(bad - 1)
+        self.step = bad - 1
+        self.stop_nonfinite(bad, phase, value)
+
+    # -- what a subclass says ----------------------------------------------------------------
+    def run_step(self, s: int) -> None:
+        """Step ``s`` (1-based): the optimiser work; values kept on the device for :meth:`flush`."""
+        raise NotImplementedError
+
+    def flush(self, upto: int) -> None:
+        """Copy the kept values of the steps up to ``upto`` off the device once, write rows."""
+        raise NotImplementedError
+
+    def postfix(self) -> dict[str, Any]:
+        """The progress bar's figures, after a flush."""
+        return {}
+
+    def between(self, s: int, at_checkpoint: bool) -> None:
+        """Called after each step's flush, before its checkpoint (e.g. sync checks)."""
+
+    def build_state(self, epoch: int) -> dict[str, Any]:
+        """The subclass's part of a checkpoint (models, optimisers, scalers, ...)."""
+        raise NotImplementedError
+
+    def restore_state(self, ck: dict[str, Any]) -> None:
+        """Restore :meth:`build_state` from a checkpoint loaded to the CPU."""
+        raise NotImplementedError
+
+    def open_outputs(self, resume: bool) -> None:
+        """Rank 0: write the config, open the logs (cut back to the checkpoint on resume)."""
+        raise NotImplementedError
+
+    def sync_outputs(self) -> None:
+        """Rank 0: fsync the logs."""
+
+    def close_outputs(self) -> None:
+        """Rank 0: close the logs."""
+
+    def summary(self, status: str, failure: str | None) -> dict[str, Any]:
+        """``run.json`` beyond ``format`` and ``kind``."""
+        raise NotImplementedError
