@@ -286,7 +286,13 @@ def fit_to_budget(
     fitted = Arch(tuple(masks), fusion)
     assert flops == exact_flops(costs, fitted), "incremental FLOPs drifted from the tables"
     return BudgetFit(
-        mode, int(budget_flops), arch, start, fitted, flops, tuple(moves),
+        mode,
+        int(budget_flops),
+        arch,
+        start,
+        fitted,
+        flops,
+        tuple(moves),
         min_flops(costs, h, fh),
     )
 
@@ -308,8 +314,14 @@ def fit_spec(
     """
     budget = int(np.floor(budget_gflops * GFLOP))
     fit = fit_to_budget(
-        spec.to_arch(), weights, fusion_probs, budget, costs,
-        held=held, fusion_held=fusion_held, mode=mode,
+        spec.to_arch(),
+        weights,
+        fusion_probs,
+        budget,
+        costs,
+        held=held,
+        fusion_held=fusion_held,
+        mode=mode,
     )
     new = ArchSpec.from_arch(
         fit.arch,
