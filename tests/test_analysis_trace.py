@@ -129,16 +129,22 @@ def test_csv_cut_at_newline_drops_the_incomplete_step(tmp_path: Path, frames: tu
 @pytest.mark.parametrize(
     ("bad", "why"),
     [
-        (b"\x00\xff\xfe garbage\n", "fields"),
-        (b"7,0,3,k3_e1_g3,1.0,abc,0.1\n", "weight"),
+        (b"\x00\xff\xfe garbage\n", "NUL bytes"),
+        (b"7,0,3,k3_e1_g3,1.0\n", "wrong number of fields"),
+        (b"7,0,3,k3_e1_g3,1.0,abc,0.1\n", "does not parse"),
         (b"7,0,3,k9_e1_g3,1.0,0.5,0.1\n", "unknown candidate"),
         (b"7,0,99,k3_e1_g3,1.0,0.5,0.1\n", "layer out of range"),
         (b"7,0,300,k3_e1_g3,1.0,0.5,0.1\n", "layer out of range"),
         (b"99999999999,0,3,k3_e1_g3,1.0,0.5,0.1\n", "step or epoch"),
+        (b"-5,0,3,k3_e1_g3,1.0,0.5,0.1\n", "step or epoch"),
         (b"7,0,16,k3_e1_g3,1.0,0.5,0.1\n", "does not belong"),
+        (b"7,0,3,k3_e1_g3,1.0,-7.5,0.1\n", "weight outside [0, 1]"),
+        (b"7,0,3,k3_e1_g3,1.0,inf,0.1\n", "weight outside [0, 1]"),
+        (b"7,0,3,k3_e1_g3,1.0,nan,0.1\n", "weight outside [0, 1]"),
+        (b"7,0,3,k3_e\x001_g3,1.0,0.5,0.1\n", "NUL bytes"),
     ],
 )
-def test_csv_corrupt_middle_reads_to_last_good_row(
+def test_csv_corrupt_middle_keeps_every_other_row(
     tmp_path: Path, frames: tuple, bad: bytes, why: str
 ) -> None:
     d = _run(tmp_path, frames, "csv")
@@ -148,11 +154,13 @@ def test_csv_corrupt_middle_reads_to_last_good_row(
     p.write_bytes(b"".join([*lines[:k], bad, *lines[k + 1 :]]))
     with pytest.warns(TraceDamage):
         df, damage = read_gates(p)
-    assert len(df) == k - 1
-    assert damage[0].line == k + 1
-    assert damage[0].rows == len(lines) - 1 - (k - 1)
-    assert why in damage[0].reason
-    assert damage[0].steps[-1] == STEPS - 1
+    src = frames[0].drop(index=k - 1).reset_index(drop=True)
+    assert len(df) == len(src) == len(lines) - 2  # all but the header and the bad line
+    np.testing.assert_array_equal(df["weight"].to_numpy(), src["weight"].to_numpy())
+    np.testing.assert_array_equal(df["step"].to_numpy(), src["step"].to_numpy())
+    assert (damage[0].rows, damage[0].line) == (1, k + 1)
+    assert list(damage[0].causes.values()) == [1] and why in next(iter(damage[0].causes))
+    assert why in damage[0].message() and f"line {k + 1}" in damage[0].message()
 
 
 def test_missing_columns_are_named(tmp_path: Path, frames: tuple) -> None:
@@ -176,7 +184,7 @@ def test_truncated_parquet_is_a_clear_error(tmp_path: Path, frames: tuple) -> No
         read_gates(p)
 
 
-def test_parquet_bad_row_group_reads_the_groups_before(tmp_path: Path, frames: tuple) -> None:
+def test_parquet_bad_row_group_is_skipped(tmp_path: Path, frames: tuple) -> None:
     p = tmp_path / "gates.parquet"
     group = NUM_GATES * 5
     write_table(frames[0], p, row_group_size=group)
@@ -189,10 +197,11 @@ def test_parquet_bad_row_group_reads_the_groups_before(tmp_path: Path, frames: t
     p.write_bytes(bytes(data))
     with pytest.warns(TraceDamage):
         df, damage = read_gates(p)
-    assert len(df) == bad * group
-    assert damage[0].rows == len(frames[0]) - bad * group
-    assert damage[0].steps == (bad * 5, STEPS - 1)
+    assert len(df) == len(frames[0]) - group  # the groups before and after it are kept
+    assert damage[0].rows == group
+    assert damage[0].steps == (bad * 5, bad * 5 + 4)
     assert "row group 3" in damage[0].reason
+    assert damage[0].causes == {"unreadable Parquet row group": group}
 
 
 def test_nothing_readable_is_an_error(tmp_path: Path) -> None:
@@ -319,3 +328,39 @@ def test_reads_the_trainers_trace_writer(tmp_path: Path) -> None:
         t = read_trace(tmp_path, resolution=(RES, RES))
     assert int(t.steps[-1]) == 11
     assert {d.steps for d in t.damage} == {(12,)}
+
+
+def test_bad_rows_among_good_ones_change_no_metric(tmp_path: Path) -> None:
+    """Issue 20's case: 12 steps, bad lines inserted mid-file, every good row still counts."""
+    from archtools.analysis.metrics import compute_metrics
+
+    clean = read_trace(synth_run(tmp_path / "clean", steps=12, height=RES, width=RES, seed=3))
+    d = synth_run(tmp_path / "bad", steps=12, height=RES, width=RES, seed=3)
+    p = d / "gates.csv"
+    lines = p.read_bytes().splitlines(keepends=True)
+    bad = {
+        "wrong number of fields": b"5,2,3,k3_e1_g3\n",
+        "a value that does not parse": b"5,2,3,k3_e1_g3,1.0,abc,0.1\n",
+        "step or epoch not a non-negative integer": b"-5,2,3,k3_e1_g3,1.0,0.5,0.1\n",
+        "weight outside [0, 1] or not finite": b"5,2,3,k3_e1_g3,1.0,-7.5,0.1\n",
+        "layer out of range 0..16": b"5,2,17,k3_e1_g3,1.0,0.5,0.1\n",
+        "unknown candidate name": b"5,2,3,k3_e9_g3,1.0,0.5,0.1\n",
+        "NUL bytes": b"\x00\x00\x00\x00\n",
+    }
+    inf_row = b"6,3,4,skip,1.0,inf,0.1\n"
+    at = len(lines) // 3  # in step 4 of 12: before the fix, steps 4..11 were lost
+    p.write_bytes(b"".join([*lines[:at], *bad.values(), inf_row, *lines[at:]]))
+    with pytest.warns(TraceDamage):
+        t = read_trace(d)
+    assert t.n_steps == clean.n_steps == 12
+    np.testing.assert_array_equal(t.weights, clean.weights)
+    np.testing.assert_array_equal(t.fusion, clean.fusion)
+    m, m0 = compute_metrics(t), compute_metrics(clean)
+    assert m.summary["flips_total"] == m0.summary["flips_total"]
+    (damage,) = t.damage
+    expected = dict.fromkeys(bad, 1)
+    expected["weight outside [0, 1] or not finite"] += 1
+    assert damage.causes == expected
+    assert damage.rows == len(bad) + 1 and damage.line == at + 1
+    for cause in bad:
+        assert cause in damage.message()

@@ -1,14 +1,15 @@
-"""Reading one trace file (SPEC section 8), CSV or Parquet, in one pass, robust to damage.
+"""Reading one trace file (SPEC section 8), CSV or Parquet, in one pass, keeping its good rows.
 
 A gate table (``gates.csv`` / ``gates.parquet``) and a scalar log (``scalars.csv`` /
 ``scalars.parquet``) are read into tidy pandas DataFrames with compact dtypes (``step``/``epoch``
 int32, ``layer`` int8, ``candidate`` categorical over the 19 candidate and 4 fusion names,
 floats float32 in the gate table).
 
-A file cut off mid-write or garbled part-way is read up to its last good row: the first row that
-does not parse, has the wrong number of fields, names an unknown candidate or an impossible layer
-ends the good part, and everything from there on is reported as a :class:`TraceDamage` warning
-(rows lost, steps touched, the first bad line and why), never raised. A missing column, an
+A file cut off mid-write or garbled part-way keeps every good row: a row that has the wrong
+number of fields, holds NUL bytes, does not parse, or names a negative step, an impossible layer,
+an unknown candidate or a weight outside [0, 1] is skipped, and the skipped rows are counted per
+cause in one :class:`TraceDamage` warning per file (rows skipped, the causes, the first bad line,
+the steps touched), never raised. A missing column, a file that is not a regular file, an
 unreadable file or a file with no good row at all is bad input (:class:`ArchtoolsError` naming
 the file and the columns).
 
@@ -16,12 +17,15 @@ Example:
     >>> import tempfile, pathlib, warnings
     >>> p = pathlib.Path(tempfile.mkdtemp()) / "gates.csv"
     >>> _ = p.write_text("step,epoch,layer,candidate,alpha,weight,eps\\n"
-    ...                  "0,0,0,skip,1.0,0.9,0.1\\n1,0,0,skip,0.9,0.8,0.1\\n1,0,0,sk")
+    ...                  "0,0,0,skip,1.0,0.9,0.1\\n1,0,0,skip,0.9,-7.5,0.1\\n"
+    ...                  "2,0,0,skip,0.9,0.8,0.1\\n3,0,0,sk")
     >>> with warnings.catch_warnings(record=True) as w:
     ...     warnings.simplefilter("always")
     ...     df, damage = read_gates(p)
-    >>> len(df), df["candidate"].dtype.name, damage[0].rows, damage[0].steps
-    (2, 'category', 1, (1,))
+    >>> list(df["step"]), df["candidate"].dtype.name, damage[0].rows, damage[0].steps
+    ([0, 2], 'category', 2, (1, 3))
+    >>> damage[0].causes
+    {'last line not terminated: cut off': 1, 'weight outside [0, 1] or not finite': 1}
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from archtools.errors import ArchtoolsError
+from archtools.io import check_regular_file
 from archtools.space.candidates import CANDIDATE_NAMES, FUSION_NAMES, NUM_CANDIDATES
 from archtools.space.macro import FUSION_LAYER_INDEX
 from archtools.traceformat import GATE_COLUMNS, SCALAR_COLUMNS
@@ -61,32 +66,41 @@ _GATE_TYPES: Final[dict[str, pa.DataType]] = {
     "eps": pa.float32(),
 }
 _INT_RE: Final = r"^\s*[-+]?\d+\s*$"
+_STEP_RE: Final = r"^\s*\d{1,18}\s*$"  # a step number that fits int64, for the report
 _FLOAT_RE: Final = r"^\s*[-+]?((\d+\.?\d*|\.\d+)([eE][-+]?\d+)?|nan|inf|infinity)\s*$"
 
 
 class TraceDamage(UserWarning):
-    """A damaged trace file: the rows from ``line`` on could not be used.
+    """The rows of a trace file that could not be used, counted per cause.
 
     Attributes:
         file: the file.
-        rows: data rows lost (unreadable, or after the first bad one).
+        rows: data rows skipped (every good row before and after them is kept).
         steps: the steps those rows belonged to, where they could be read (sorted).
         line: the first bad line (1-based, the header is line 1), or None when unknown
             (Parquet row groups, an incomplete last step).
-        reason: what was wrong.
+        reason: what was wrong: the causes and their counts, in one line.
+        causes: rows skipped per cause (:data:`CAUSES` names them), in the order found.
     """
 
     def __init__(
-        self, file: str, rows: int, steps: tuple[int, ...], line: int | None, reason: str
+        self,
+        file: str,
+        rows: int,
+        steps: tuple[int, ...],
+        line: int | None,
+        reason: str,
+        causes: dict[str, int] | None = None,
     ) -> None:
         self.file, self.rows, self.steps, self.line, self.reason = file, rows, steps, line, reason
+        self.causes = dict(causes or {})
         super().__init__(self.message())
 
     def message(self) -> str:
-        """One line: file, rows and steps lost, where and why."""
-        at = f" from line {self.line}" if self.line is not None else ""
+        """One line: file, rows skipped per cause, the first bad line, the steps touched."""
+        at = f"; first at line {self.line}" if self.line is not None else ""
         st = _steps_text(self.steps)
-        return f"{self.file}: {self.rows} row(s) unusable{at} ({self.reason}){st}"
+        return f"{self.file}: {self.rows} row(s) skipped ({self.reason}){at}{st}"
 
     def as_dict(self) -> dict[str, Any]:
         """Plain-JSON form."""
@@ -96,7 +110,58 @@ class TraceDamage(UserWarning):
             "steps": list(self.steps),
             "line": self.line,
             "reason": self.reason,
+            "causes": dict(self.causes),
         }
+
+
+CAUSES: Final = {
+    "fields": "wrong number of fields",
+    "nul": "NUL bytes",
+    "cut": "last line not terminated: cut off",
+    "parse": "a value that does not parse",
+    "missing": "missing value",
+    "step": "step or epoch not a non-negative integer",
+    "layer": "layer out of range 0..16",
+    "candidate": "unknown candidate name",
+    "belong": "candidate does not belong to its layer",
+    "weight": "weight outside [0, 1] or not finite",
+    "group": "unreadable Parquet row group",
+}
+"""The causes of a skipped row: key -> what the damage report says."""
+
+
+class _Faults:
+    """The rows skipped from one file: counts per cause, first line, steps touched."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self.notes: dict[str, str] = {}  # cause -> the first example, for the message
+        self.lines: list[int] = []
+        self.steps: set[int] = set()
+
+    def add(self, cause: str, n: int, lines: Any = (), steps: Any = (), note: str = "") -> None:
+        if n <= 0:
+            return
+        self.counts[cause] = self.counts.get(cause, 0) + n
+        if note and cause not in self.notes:
+            self.notes[cause] = note
+        self.lines += [int(x) for x in lines[:1]] if len(lines) else []
+        self.steps |= {int(v) for v in steps}
+
+    @property
+    def rows(self) -> int:
+        return sum(self.counts.values())
+
+    def damage(self, path: Path) -> list[TraceDamage]:
+        if not self.rows:
+            return []
+        reason = ", ".join(
+            f"{CAUSES[c]}: {n}" + (f" ({self.notes[c]})" if c in self.notes else "")
+            for c, n in self.counts.items()
+        )
+        line = min(self.lines) if self.lines else None
+        return [TraceDamage(str(path), self.rows, tuple(sorted(self.steps)), line, reason,
+                            {CAUSES[c]: n for c, n in self.counts.items()})]
 
 
 def _steps_text(steps: tuple[int, ...]) -> str:
@@ -143,50 +208,86 @@ def _ends_with_newline(path: Path) -> bool:
 
 @dataclass
 class _Read:
-    """A table read from a file and what could not be read from it."""
+    """The rows read from a file (``lines[i]``: the line of row i, None for Parquet)."""
 
     table: pa.Table
-    line: int | None = None
-    lost: int = 0
-    reason: str = ""
-    steps: tuple[int, ...] = ()
+    lines: np.ndarray | None
+    faults: _Faults
 
 
-_CUT = "last line not terminated: cut off"
+def _keep(got: _Read, keep: np.ndarray) -> _Read:
+    """Only the rows where ``keep`` is true."""
+    if bool(keep.all()):
+        return got
+    lines = got.lines[keep] if got.lines is not None else None
+    return _Read(got.table.filter(pa.array(keep)), lines, got.faults)
+
+
+def _drop(got: _Read, bad: np.ndarray, cause: str, note: str = "") -> _Read:
+    """Count the rows where ``bad`` is true under ``cause`` and drop them."""
+    if not bad.any():
+        return got
+    lines = got.lines[bad] if got.lines is not None else ()
+    steps = _int_values(got.table.column("step").filter(pa.array(bad)))
+    got.faults.add(cause, int(bad.sum()), lines, steps, note)
+    return _keep(got, ~bad)
 
 
 def _read_csv(
     path: Path, types: dict[str, pa.DataType], columns: list[str], header: list[str]
 ) -> _Read:
-    """Read a CSV file in one pass when it is sound, else salvage its good part."""
+    """Read a CSV file in one pass when it is sound, else salvage every good row."""
     opts = pacsv.ConvertOptions(column_types=types, include_columns=columns)
     try:
         table = pacsv.read_csv(path, convert_options=opts, parse_options=pacsv.ParseOptions())
     except (pa.ArrowInvalid, pa.ArrowTypeError, UnicodeDecodeError):
-        return _salvage_csv(path, types, columns, header)
-    n = table.num_rows
-    if n and not _ends_with_newline(path):
+        got = _salvage_csv(path, types, columns, header)
+    else:
+        got = _Read(table, np.arange(table.num_rows, dtype=np.int64) + 2, _Faults())
+        for c in columns:  # NUL bytes inside a text field parse, but are damage
+            if pa.types.is_dictionary(types[c]):
+                text = pc.cast(table.column(c), pa.string())
+                got = _drop(got, _nul(text), "nul")
+    n = got.table.num_rows
+    if n and got.lines is not None and not _ends_with_newline(path):
         # the last line was cut off mid-write: its last value may be a prefix of the real one
-        steps = _int_values(table.column("step").slice(n - 1)) if "step" in columns else ()
-        return _Read(table.slice(0, n - 1), n + 1, 1, _CUT, steps)
-    return _Read(table)
+        last = np.zeros(n, dtype=bool)
+        last[-1] = got.lines[-1] == _last_line(path)
+        got = _drop(got, last, "cut")
+    return got
+
+
+def _last_line(path: Path) -> int:
+    """1-based number of the file's last line (one past its newlines)."""
+    count = 0
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            count += block.count(b"\n")
+    return count + 1
+
+
+def _nul(col: pa.ChunkedArray) -> np.ndarray:
+    m = pc.match_substring(col, "\x00")
+    return np.asarray(pc.fill_null(m, False).to_numpy(zero_copy_only=False), dtype=bool)
 
 
 def _salvage_csv(
     path: Path, types: dict[str, pa.DataType], columns: list[str], header: list[str]
 ) -> _Read:
-    """The slow path for a damaged CSV: every field as text, then cut at the first bad line."""
-    skipped: list[tuple[int, str]] = []
-    skipped_steps: dict[int, int] = {}
+    """The slow path for a damaged CSV: every field as text, bad rows counted and dropped."""
+    faults = _Faults()
+    skipped: list[tuple[int, str, list[int], str]] = []
     at = header.index("step") if "step" in header else -1
 
     def on_invalid(row: Any) -> str:
         # single-threaded reads number the rows (1-based lines, the header is line 1)
         number = int(row.number) if row.number is not None else 0
-        skipped.append((number, f"{row.actual_columns} fields instead of {row.expected_columns}"))
-        fields = str(row.text).split(",")
-        if 0 <= at < len(fields) and fields[at].strip().isdigit():
-            skipped_steps[number] = int(fields[at])
+        text = str(row.text)
+        fields = text.split(",")
+        ok = 0 <= at < len(fields) and fields[at].strip().isdigit() and len(fields[at]) < 19
+        cause = "nul" if "\x00" in text else "fields"
+        note = f"{row.actual_columns} instead of {row.expected_columns}"
+        skipped.append((number, cause, [int(fields[at])] if ok else [], note * (cause == "fields")))
         return "skip"
 
     raw = pacsv.read_csv(
@@ -201,34 +302,28 @@ def _salvage_csv(
     )
     n = raw.num_rows
     lines = np.arange(n, dtype=np.int64) + 2  # row i is on line i + 2 + rows skipped before it
-    for s, _ in sorted(skipped):
-        lines[lines >= s] += 1
-    bad = np.zeros(n, dtype=bool)
-    first_fault: dict[int, str] = {}
+    for number, _, _, _ in sorted(skipped):
+        lines[lines >= number] += 1
+    cut = _last_line(path) if not _ends_with_newline(path) else -1
+    for number, cause, step, note in skipped:
+        faults.add("cut" if number == cut else cause, 1, [number], step, note)
+    got = _Read(raw, lines, faults)
+    nul = np.zeros(n, dtype=bool)
     for name in columns:
-        col = raw.column(name)
+        nul |= _nul(raw.column(name))
+    got = _drop(got, nul, "nul")
+    for name in columns:
+        col = got.table.column(name)
+        missing = np.asarray(col.is_null().to_numpy(zero_copy_only=False), dtype=bool)
+        got = _drop(got, missing, "missing", f"column {name!r}")
         if pa.types.is_dictionary(types[name]) or pa.types.is_string(types[name]):
-            ok = pc.invert(pc.is_null(col))
-        else:
-            pattern = _INT_RE if pa.types.is_integer(types[name]) else _FLOAT_RE
-            ok = pc.match_substring_regex(col, pattern, ignore_case=True)
-        okn = pc.fill_null(ok, False).to_numpy(zero_copy_only=False)
-        new = ~okn & ~bad
-        if new.any():
-            first_fault.setdefault(int(np.argmax(new)), f"bad value in column {name!r}")
-        bad |= ~okn
-    row = int(np.argmax(bad)) if bad.any() else n
-    line = int(lines[row]) if row < n else None
-    reason = first_fault.get(row, "") + _sample(raw, row, columns)
-    if skipped and (line is None or min(skipped)[0] < line):
-        line, reason = min(skipped)
-        row = int(np.searchsorted(lines, line))
-    if line is None and n and not _ends_with_newline(path):
-        row, line, reason = n - 1, int(lines[n - 1]), _CUT
-    steps = _int_values(raw.column("step").slice(row)) if "step" in columns else ()
-    later = {v for k, v in skipped_steps.items() if line is not None and k >= line}
-    steps = tuple(sorted(set(steps) | later))
-    good = raw.slice(0, row)
+            continue
+        col = got.table.column(name)
+        pattern = _INT_RE if pa.types.is_integer(types[name]) else _FLOAT_RE
+        ok = pc.fill_null(pc.match_substring_regex(col, pattern, ignore_case=True), False)
+        bad = ~np.asarray(ok.to_numpy(zero_copy_only=False), dtype=bool)
+        got = _drop(got, bad, "parse", _sample(got.table, bad, name))
+    good = got.table
     table = pa.table(
         {
             c: pc.utf8_trim_whitespace(good.column(c))
@@ -237,35 +332,35 @@ def _salvage_csv(
             for c in columns
         }
     )
-    return _Read(table, line, n + len(skipped) - row, reason, steps)
+    return _Read(table, got.lines, faults)
 
 
 def _wide(t: pa.DataType) -> pa.DataType:
     return pa.int64() if pa.types.is_integer(t) else t
 
 
-def _sample(raw: pa.Table, row: int, columns: list[str]) -> str:
-    """The start of a bad row, for the message."""
-    if row >= raw.num_rows:
+def _sample(table: pa.Table, bad: np.ndarray, name: str) -> str:
+    """The first bad value of a column, for the message."""
+    if not bad.any():
         return ""
-    text = ",".join(
-        "" if v is None else str(v) for v in (raw.column(c)[row].as_py() for c in columns)
-    )
-    return f": {text[:60]!r}"
+    v = table.column(name)[int(np.argmax(bad))].as_py()
+    return f"column {name!r}: {str(v)[:30]!r}"
 
 
 def _int_values(col: pa.ChunkedArray) -> tuple[int, ...]:
     """The distinct integers of a column (text or integer), sorted; unparsable ones skipped."""
     if pa.types.is_string(col.type):
         col = pc.utf8_trim_whitespace(col)
-        col = pc.filter(col, pc.fill_null(pc.match_substring_regex(col, _INT_RE), False))
+        col = pc.filter(col, pc.fill_null(pc.match_substring_regex(col, _STEP_RE), False))
         col = pc.cast(col, pa.int64())
+    elif not pa.types.is_integer(col.type):
+        return ()
     vals = pc.unique(col.drop_null()).to_numpy(zero_copy_only=False)
     return tuple(sorted(int(v) for v in vals))
 
 
 def _read_parquet(path: Path, required: tuple[str, ...], only_required: bool) -> _Read:
-    """Read a Parquet file row group by row group, stopping at the first unreadable one."""
+    """Read a Parquet file, row group by row group where one is damaged (skipping it)."""
     try:
         pf = pq.ParquetFile(path)
     except (pa.ArrowInvalid, OSError) as exc:
@@ -277,8 +372,9 @@ def _read_parquet(path: Path, required: tuple[str, ...], only_required: bool) ->
     names = pf.schema_arrow.names
     _check_columns(path, names, required)
     columns = [c for c in names if c in required] if only_required else names
+    faults = _Faults()
     try:  # one pass, every row group and column in parallel
-        return _Read(pf.read(columns=columns))
+        return _Read(pf.read(columns=columns), None, faults)
     except (pa.ArrowException, OSError, ValueError):
         pass  # a damaged row group: read them one by one to find it
     meta = pf.metadata
@@ -287,27 +383,19 @@ def _read_parquet(path: Path, required: tuple[str, ...], only_required: bool) ->
         try:
             parts.append(pf.read_row_group(g, columns=columns))
         except (pa.ArrowException, OSError, ValueError) as exc:
-            lost = sum(meta.row_group(k).num_rows for k in range(g, meta.num_row_groups))
-            why = f"row group {g} of {meta.num_row_groups} unreadable: {str(exc).splitlines()[0]}"
-            table = (
-                pa.concat_tables(parts) if parts else pf.schema_arrow.empty_table().select(columns)
-            )
-            return _Read(table, None, lost, why, _group_steps(meta, names.index("step"), g))
+            why = f"row group {g} of {meta.num_row_groups}: {str(exc).splitlines()[0][:60]}"
+            steps = _group_steps(meta, names.index("step"), g)
+            faults.add("group", meta.row_group(g).num_rows, (), steps, why)
     table = pa.concat_tables(parts) if parts else pf.schema_arrow.empty_table().select(columns)
-    return _Read(table)
+    return _Read(table, None, faults)
 
 
-def _group_steps(meta: Any, col: int, start: int) -> tuple[int, ...]:
-    """Step range of the lost row groups, from the Parquet statistics (when written)."""
-    lo: Any = None
-    hi: Any = None
-    for k in range(start, meta.num_row_groups):
-        st = meta.row_group(k).column(col).statistics
-        if st is None or not st.has_min_max:
-            return ()
-        lo = st.min if lo is None else min(lo, st.min)
-        hi = st.max if hi is None else max(hi, st.max)
-    return () if lo is None else (int(lo), int(hi)) if lo != hi else (int(lo),)
+def _group_steps(meta: Any, col: int, g: int) -> tuple[int, ...]:
+    """Step range of a lost row group, from the Parquet statistics (when written)."""
+    st = meta.row_group(g).column(col).statistics
+    if st is None or not st.has_min_max:
+        return ()
+    return (int(st.min), int(st.max)) if st.min != st.max else (int(st.min),)
 
 
 def _candidate_codes(col: pa.ChunkedArray) -> tuple[np.ndarray, np.ndarray]:
@@ -340,7 +428,8 @@ def _ints(table: pa.Table, name: str, target: pa.DataType) -> tuple[np.ndarray, 
     try:
         if col.null_count:
             raise pa.ArrowInvalid("nulls")
-        return pc.cast(col, target).to_numpy(zero_copy_only=False), np.zeros(len(col), dtype=bool)
+        values = pc.cast(col, target).to_numpy(zero_copy_only=False)
+        return values, values < 0
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         wide = np.nan_to_num(_numpy(table, name, np.float64), nan=-1.0)
         info = np.iinfo(target.to_pandas_dtype())
@@ -348,34 +437,52 @@ def _ints(table: pa.Table, name: str, target: pa.DataType) -> tuple[np.ndarray, 
         return np.where(bad, 0, wide).astype(target.to_pandas_dtype()), bad
 
 
-def _gate_frame(table: pa.Table) -> tuple[pd.DataFrame, np.ndarray, str]:
-    """The tidy frame, a mask of rows that are not valid gates, and the first one's fault."""
+def _gate_checks(table: pa.Table) -> list[tuple[np.ndarray, str, str]]:
+    """(bad-row mask, cause, column for the example) of every row check, in order."""
     n = table.num_rows
     nulls = np.zeros(n, dtype=bool)
-    for c in GATE_COLUMNS:
-        if table.column(c).null_count:
+    for c in GATE_COLUMNS:  # a null weight ("nan" reads as null) is a weight fault, below
+        if c != "weight" and table.column(c).null_count:
             nulls |= table.column(c).is_null().to_numpy(zero_copy_only=False)
-    step, bad_step = _ints(table, "step", pa.int32())
-    epoch, bad_epoch = _ints(table, "epoch", pa.int32())
+    _, bad_step = _ints(table, "step", pa.int32())
+    _, bad_epoch = _ints(table, "epoch", pa.int32())
     layer, bad_layer = _ints(table, "layer", pa.int8())
     codes, unknown = _candidate_codes(table.column("candidate"))
-    is_fusion = codes >= NUM_CANDIDATES
-    faults = [
-        (nulls, "missing value"),
-        (bad_step | bad_epoch, "step or epoch not a non-negative integer"),
-        (bad_layer | (layer > FUSION_LAYER_INDEX), "layer out of range 0..16"),
-        (unknown & ~nulls, "unknown candidate name"),
-        ((layer == FUSION_LAYER_INDEX) != is_fusion, "candidate does not belong to its layer"),
+    weight = _numpy(table, "weight", np.float64)
+    with np.errstate(invalid="ignore"):
+        bad_weight = ~np.isfinite(weight) | (weight < 0) | (weight > 1)
+    return [
+        (nulls, "missing", ""),
+        (bad_step | bad_epoch, "step", "step"),
+        (bad_layer | (layer > FUSION_LAYER_INDEX), "layer", "layer"),
+        (unknown, "candidate", "candidate"),
+        ((layer == FUSION_LAYER_INDEX) != (codes >= NUM_CANDIDATES), "belong", "candidate"),
+        (bad_weight, "weight", "weight"),
     ]
-    bad = np.zeros(n, dtype=bool)
-    for m, _ in faults:
-        bad |= m
-    fault = next(r for m, r in faults if m[int(np.argmax(bad))]) if bad.any() else ""
-    df = pd.DataFrame(
+
+
+def _apply(got: _Read, checks: list[tuple[np.ndarray, str, str]]) -> _Read:
+    """Count each bad row under the first check it fails, and keep the others."""
+    taken = np.zeros(got.table.num_rows, dtype=bool)
+    for mask, cause, column in checks:
+        m = mask & ~taken
+        if m.any():
+            lines = got.lines[m] if got.lines is not None else ()
+            steps = _int_values(got.table.column("step").filter(pa.array(m)))
+            note = _sample(got.table, m, column) if column else ""
+            got.faults.add(cause, int(m.sum()), lines, steps, note)
+            taken |= m
+    return _keep(got, ~taken)
+
+
+def _gate_frame(table: pa.Table) -> pd.DataFrame:
+    """The tidy frame of rows that passed :func:`_gate_checks`."""
+    codes, _ = _candidate_codes(table.column("candidate"))
+    return pd.DataFrame(
         {
-            "step": step,
-            "epoch": epoch,
-            "layer": layer,
+            "step": _ints(table, "step", pa.int32())[0],
+            "epoch": _ints(table, "epoch", pa.int32())[0],
+            "layer": _ints(table, "layer", pa.int8())[0],
             "candidate": pd.Categorical.from_codes(codes, dtype=GATE_DTYPE),
             "alpha": _numpy(table, "alpha", np.float32),
             "weight": _numpy(table, "weight", np.float32),
@@ -383,7 +490,6 @@ def _gate_frame(table: pa.Table) -> tuple[pd.DataFrame, np.ndarray, str]:
         },
         copy=False,
     )
-    return df, bad, fault
 
 
 def _file_kind(path: Path) -> str:
@@ -397,8 +503,7 @@ def _file_kind(path: Path) -> str:
 
 def _open(path: str | os.PathLike[str]) -> tuple[Path, str]:
     p = Path(path)
-    if not p.is_file():
-        raise _error(p, "trace file not found" if not p.exists() else "not a file")
+    check_regular_file(p, "trace")  # a FIFO or a device is refused before anything opens it
     return p, _file_kind(p)
 
 
@@ -409,17 +514,22 @@ def _report(damage: list[TraceDamage]) -> list[TraceDamage]:
 
 
 def read_gates(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, list[TraceDamage]]:
-    """Read a long gate table (CSV or Parquet) to its last good row.
+    """Read a long gate table (CSV or Parquet), keeping every good row.
+
+    A bad row is skipped and counted under its cause (:data:`CAUSES`: wrong field count, NUL
+    bytes, a value that does not parse, step, layer, candidate or weight out of range, a cut-off
+    last line, an unreadable Parquet row group); the rows before and after it are kept.
 
     Args:
         path: ``gates.csv`` or ``gates.parquet``.
 
     Returns:
         The tidy frame (the columns of :data:`GATE_COLUMNS`, compact dtypes) and the damage
-        found, which is also issued as :class:`TraceDamage` warnings.
+        found (at most one :class:`TraceDamage`, with the counts), also issued as a warning.
 
     Raises:
-        ArchtoolsError: missing file or columns, unreadable Parquet, no good row at all.
+        ArchtoolsError: missing file or columns, not a regular file, unreadable Parquet, no good
+            row at all.
     """
     p, kind = _open(path)
     if kind == "csv":
@@ -428,26 +538,16 @@ def read_gates(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, list[TraceDa
         got = _read_csv(p, _GATE_TYPES, list(GATE_COLUMNS), header)
     else:
         got = _read_parquet(p, GATE_COLUMNS, True)
-    df, bad, fault = _gate_frame(got.table)
-    if bad.any():
-        first = int(np.argmax(bad))
-        rest = df["step"].to_numpy()[first:][~bad[first:]]
-        got.steps = tuple(sorted(set(got.steps) | {int(v) for v in np.unique(rest)}))
-        got.lost += len(df) - first
-        # a CSV row's line is its index + 2 when no earlier line was skipped (sound part)
-        got.line = first + 2 if kind == "csv" else None
-        got.reason = f"{fault} at data row {first + 1}" + (
-            f"; later: {got.reason}" if got.reason else ""
-        )
-        df = df.iloc[:first].reset_index(drop=True)
-    damage = [TraceDamage(str(p), got.lost, got.steps, got.line, got.reason)] if got.lost else []
+    got = _apply(got, _gate_checks(got.table))
+    df = _gate_frame(got.table)
+    damage = got.faults.damage(p)
     if df.empty:
         raise _error(p, "no readable gate rows" + (f": {damage[0].reason}" if damage else ""))
     return df, _report(damage)
 
 
 def read_scalars(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, list[TraceDamage]]:
-    """Read the scalar log (CSV or Parquet) to its last good row.
+    """Read the scalar log (CSV or Parquet), keeping every good row (as :func:`read_gates`).
 
     All columns are kept (learning rates too); ``step`` and ``epoch`` become int32, the rest
     float64.
@@ -463,17 +563,19 @@ def read_scalars(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, list[Trace
         got = _read_csv(p, types, header, header)
     else:
         got = _read_parquet(p, SCALAR_COLUMNS, False)
+    t = got.table
+    nulls = t.column("step").is_null().to_numpy(zero_copy_only=False) | t.column(
+        "epoch"
+    ).is_null().to_numpy(zero_copy_only=False)
+    _, bad_step = _ints(t, "step", pa.int32())
+    _, bad_epoch = _ints(t, "epoch", pa.int32())
+    got = _apply(got, [(np.asarray(nulls, bool), "missing", ""),
+                       (bad_step | bad_epoch, "step", "step")])
     df = pd.DataFrame({c: _numpy(got.table, c, np.float64) for c in got.table.column_names})
-    bad = df[["step", "epoch"]].isna().any(axis=1).to_numpy()
-    if bad.any():
-        first = int(np.argmax(bad))
-        got.lost += len(df) - first
-        got.reason = got.reason or f"missing step or epoch at data row {first + 1}"
-        df = df.iloc[:first]
     df = df.astype({"step": np.int32, "epoch": np.int32}).reset_index(drop=True)
-    damage = [TraceDamage(str(p), got.lost, got.steps, got.line, got.reason)] if got.lost else []
+    damage = got.faults.damage(p)
     if df.empty:
-        raise _error(p, "no readable scalar rows" + (f": {got.reason}" if got.reason else ""))
+        raise _error(p, "no readable scalar rows" + (f": {damage[0].reason}" if damage else ""))
     return df, _report(damage)
 
 
