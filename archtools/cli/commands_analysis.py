@@ -126,17 +126,27 @@ def discretize_cmd(
         None, "--output", "-o", help="Write the spec here (atomically)."
     ),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RES_HELP),
+    fit: str = typer.Option(
+        "budget", "--fit", help="Fit to the run's budget (archtools.budget.fit): budget "
+        "(remove lowest-weight candidates until it fits), fill (then add back), or none.",
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
-    """Discretise a run at a step into a spec (weight >= threshold; empty layer keeps its largest).
+    """Discretise a run at a step into a spec (weight >= threshold; empty layer keeps its largest),
+    fitted to the run's budget; expected, thresholded and fitted GFLOPs shown side by side.
 
     With --format json the spec itself is printed (pipe it to a file, or use -o).
     """
     from archtools.analysis.discrete import discretize
+    from archtools.budget.fit import fit_spec
     from archtools.spec import save_spec, spec_to_dict
 
     t = _trace(run, resolution)
     spec = discretize(t, threshold, step, mode=mode, gate=gate, name=name)
+    budget, i = spec.meta["budget_gflops"], t.step_index(step)
+    if budget is not None:
+        held = {"held": t.held, "fusion_held": t.fusion_held, "mode": fit}
+        spec, _ = fit_spec(spec, t.weights[i], t.fusion[i], budget, t.costs(), **held)
     if output is not None:
         save_spec(spec, output)
     meta = spec.meta
@@ -147,6 +157,14 @@ def discretize_cmd(
         ("mode", f"{meta['mode']} ({meta['mode_reason']})"),
         ("fusion", spec.fusion),
         ("GFLOPs", f"{meta['gflops']:.4f} (expected {meta['expected_gflops']:.4f})"),
+    ]
+    if "fit" in meta:  # side by side with their gaps to the budget
+        gflops = {"expected": meta["expected_gflops"], **{k: meta["fit"][f"{k}_gflops"]
+                  for k in ("thresholded", "fitted")}}  # fmt: skip
+        summary[-1:] = [("budget GFLOPs", f"{budget:.5f} (fit: {fit})")] + [
+            (f"{k} GFLOPs", f"{v:.5f} ({(v - budget) / budget:+.2%})") for k, v in gflops.items()
+        ]
+    summary += [
         ("input", f"{spec.input.height}x{spec.input.width} ({meta['resolution_source']})"),
     ]
     if output is not None:
