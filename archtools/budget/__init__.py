@@ -52,18 +52,20 @@ from archtools.budget.dist import (
     BudgetBinding,
     FlopsDistribution,
     budget_binding,
-    budget_report_section,
     flops_distribution,
 )
 from archtools.budget.fit import BudgetFit, exact_flops, fit_spec, fit_to_budget, min_flops
+from archtools.budget.report import PAPER_BUDGETS_GFLOPS, budget_report_section, histogram_png
 from archtools.budget.sampler import (
     BudgetSample,
     BudgetSampler,
     SampleStats,
+    sample_specs_under_budget,
     sample_under_budget,
 )
 
 __all__ = [
+    "PAPER_BUDGETS_GFLOPS",
     "BudgetBinding",
     "BudgetCount",
     "BudgetFit",
@@ -78,6 +80,8 @@ __all__ = [
     "fit_spec",
     "fit_to_budget",
     "flops_distribution",
+    "histogram_png",
     "min_flops",
+    "sample_specs_under_budget",
     "sample_under_budget",
 ]

@@ -18,14 +18,14 @@ from typing import Any
 
 import numpy as np
 
+from archtools.budget._certified import direct_chain, tilted_fft_chain
+from archtools.budget.sums import PILOT_BINS, SpaceSums, ceil_div, saddle_theta, space_sums
 from archtools.errors import ArchtoolsError
 from archtools.flops.conventions import DEFAULT_CONVENTION
 from archtools.flops.tables import DEFAULT_KEYPOINTS
 from archtools.space.candidates import FUSION_NAMES
-from archtools.budget._certified import direct_chain, tilted_fft_chain
 from archtools.space.macro import NUM_LAYERS
 from archtools.space.searchspace import SearchSpace
-from archtools.budget.sums import PILOT_BINS, SpaceSums, ceil_div, saddle_theta, space_sums
 
 EXACT_WORK = 2_000_000
 """Largest outer product (partial support x layer values) the exact integer path takes on."""

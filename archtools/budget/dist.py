@@ -16,14 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from archtools.budget._certified import direct_chain
+from archtools.budget.count import BudgetCount, count_under_budget
+from archtools.budget.sums import ceil_div, space_sums
 from archtools.flops.conventions import DEFAULT_CONVENTION
 from archtools.flops.tables import DEFAULT_KEYPOINTS, space_costs
-from archtools.budget.count import BudgetCount, count_under_budget
 from archtools.space.candidates import NUM_CANDIDATES
-from archtools.budget._certified import direct_chain
 from archtools.space.macro import MAX_SIZE, MIN_SIZE
 from archtools.space.searchspace import SearchSpace
-from archtools.budget.sums import ceil_div, space_sums
 
 DIST_BINS = 16384
 """Bins of the distribution histogram (direct convolution over the whole FLOPs range)."""
@@ -238,36 +238,3 @@ def flops_distribution(
         binds,
     )
 
-
-def budget_report_section(
-    height: int = 512, width: int = 512, keypoints: int = DEFAULT_KEYPOINTS
-) -> str:
-    """Markdown: how many architectures fit under the paper's 5 and 10 GFLOPs budgets.
-
-    Example:
-        >>> "| 5 |" in budget_report_section(64, 64)
-        True
-    """
-    sp = SearchSpace.full()
-    ss = space_sums(sp, height, width, keypoints)
-    lines = [
-        "## Architectures under the paper's budgets",
-        "",
-        f"Input {height}x{width} (HxW), K={keypoints}, fvcore FLOPs. Space size {sp.size():.4e}; "
-        f"a uniformly random architecture has {float(ss.mean_flops()) / 1e9:.3f} GFLOPs on average "
-        f"(std {math.sqrt(ss.var_flops()) / 1e9:.3f}). Counts are guaranteed brackets "
-        "(`archtools space count`).",
-        "",
-        "| budget GFLOPs | architectures (lower .. upper) | fraction of the space "
-        "| relative width | binds from (HxW) |",
-        "|---|---|---|---|---|",
-    ]
-    for g in (5, 10):
-        c = count_under_budget(sp, g * 10**9, height, width, keypoints)
-        b = budget_binding(g * 10**9, sp, width / height, keypoints)
-        at = "x".join(map(str, b.binds_from)) if b.binds_from else "never"
-        lines.append(
-            f"| {g} | {c.count_lower:.6e} .. {c.count_upper:.6e} | {c.fraction:.4e} | "
-            f"{c.relative_width:.1e} | {at} |"
-        )
-    return "\n".join(lines) + "\n"

@@ -8,26 +8,36 @@ the subsets that put the total in the window (counted in its sorted sums), and k
 proposal with the probability that makes every architecture of the window equally likely.
 No binning enters; every sample fits by construction and is checked in integers.
 
+:func:`sample_specs_under_budget` wraps it as spec files (``archtools sample --budget-gflops``).
+
 Example:
     >>> m, f = sample_under_budget(None, 5e9, 3, 512, 512, rng=0)
     >>> m.shape, f.shape
     ((3, 16), (3,))
+    >>> specs = sample_specs_under_budget(2, 0, 64, 64, 9, budget_flops=20e6)
+    >>> [s.name for s in specs], specs[0].meta["sampler"]
+    (['sample_0000', 'sample_0001'], 'budget')
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from archtools.budget.sums import PILOT_BINS, ceil_div, saddle_theta, space_sums, subset_masks
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
 from archtools.flops.conventions import DEFAULT_CONVENTION
 from archtools.flops.tables import DEFAULT_KEYPOINTS
+from archtools.space.arch import Arch
 from archtools.space.candidates import FULL_MASK
 from archtools.space.macro import NUM_LAYERS
 from archtools.space.searchspace import SearchSpace
-from archtools.budget.sums import PILOT_BINS, ceil_div, saddle_theta, space_sums, subset_masks
+
+if TYPE_CHECKING:
+    from archtools.spec import ArchSpec
 
 
 @dataclass
@@ -299,3 +309,48 @@ def sample_under_budget(
         space, budget_flops, height, width, keypoints, min_flops, convention
     ).sample(n, rng)
     return out.masks, out.fusions
+
+
+def sample_specs_under_budget(
+    n: int,
+    seed: int,
+    height: int,
+    width: int,
+    keypoints: int,
+    budget_flops: float,
+    min_flops: float | None = None,
+    convention: str = DEFAULT_CONVENTION,
+) -> list[ArchSpec]:
+    """``n`` specs drawn uniformly among the architectures of fpgnas-v1 within a FLOPs budget.
+
+    Like :func:`archtools.spec.sample_specs`, sample ``i`` depends only on ``(seed, i)``: it is
+    the first architecture the budget sampler accepts from ``numpy.random.default_rng([seed, i])``.
+    Each spec's ``meta`` records the sampler, seed, index, budget and its exact FLOPs.
+    """
+    from archtools.spec import SAMPLE_NAME_FORMAT, ArchSpec  # pydantic: only when specs are made
+
+    if n < 0 or seed < 0:
+        raise ArchtoolsError(f"n and seed must be >= 0, got {n}, {seed}")
+    sampler = BudgetSampler(
+        None, budget_flops, height, width, keypoints, min_flops, convention=convention
+    )
+    out = []
+    for i in range(n):
+        s = sampler.sample(1, np.random.default_rng([seed, i]))
+        arch = Arch(tuple(int(x) for x in s.masks[0]), int(s.fusions[0]))
+        meta = {
+            "sampler": "budget",
+            "seed": seed,
+            "index": i,
+            "budget_flops": int(budget_flops),
+            "flops": int(s.flops[0]),
+        }
+        if min_flops is not None:
+            meta["min_flops"] = int(min_flops)
+        name = SAMPLE_NAME_FORMAT.format(index=i)
+        out.append(
+            ArchSpec.from_arch(
+                arch, name=name, height=height, width=width, keypoints=keypoints, meta=meta
+            )
+        )
+    return out

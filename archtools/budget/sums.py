@@ -28,10 +28,10 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
+from archtools.budget._certified import fdot
 from archtools.flops.conventions import DEFAULT_CONVENTION
 from archtools.flops.tables import DEFAULT_KEYPOINTS, SpaceCosts, space_costs
 from archtools.space.candidates import NUM_CANDIDATES
-from archtools.budget._certified import fdot
 from archtools.space.macro import NUM_LAYERS
 from archtools.space.searchspace import SearchSpace
 

@@ -1,12 +1,13 @@
 """``archtools space``: the size of the space and a per-layer table of shapes and FLOPs ranges.
 
-Sub-commands (``count``, ``histogram``) are attached to :data:`space_app` by other modules.
+Its sub-commands ``count`` and ``histogram`` are those of :mod:`archtools.cli.commands_budget`.
 """
 
 from __future__ import annotations
 
 import typer
 
+from archtools.cli import commands_budget
 from archtools.cli.common import (
     FORMAT_OPTION,
     PRESET_HELP,
@@ -15,6 +16,9 @@ from archtools.cli.common import (
     resolve_resolution,
 )
 from archtools.cli.output import Format, Output, Table, emit
+
+app = typer.Typer()
+"""The commands of this module (the ``space`` group), added to the main app by ``cli.main``."""
 
 space_app = typer.Typer(
     help="The fpgnas-v1 search space: exact size and per-layer shapes and FLOPs ranges.",
@@ -126,6 +130,5 @@ def space(
     emit(space_summary(h, w, k, convention), fmt)
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools space`` to the main app."""
-    app.add_typer(space_app, name="space")
+space_app.add_typer(commands_budget.app)
+app.add_typer(space_app, name="space")

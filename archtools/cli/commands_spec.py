@@ -35,6 +35,9 @@ from archtools.spec import (
     spec_to_dict,
 )
 
+app = typer.Typer()
+"""The commands of this module (``validate``, ``sample``, the ``spec`` group)."""
+
 spec_app = typer.Typer(
     help="Discrete-architecture spec files (archtools.arch/1): JSON schema and compact ids.",
     no_args_is_help=True,
@@ -75,6 +78,7 @@ def validate_files(paths: list[Path]) -> list[dict[str, Any]]:
     return results
 
 
+@app.command("validate")
 def validate(
     specs: list[Path] = typer.Argument(..., help="Spec files to check.", show_default=False),
     fmt: Format = FORMAT_OPTION,
@@ -128,6 +132,7 @@ def from_id(
     _write_or_print(dumps_spec(spec), output)
 
 
+@app.command("sample")
 def sample(
     n: int = typer.Option(1, "--n", "-n", help="Number of specs."),
     seed: int = typer.Option(0, "--seed", help="Seed; sample i depends only on (seed, i)."),
@@ -150,7 +155,8 @@ def sample(
     if budget_gflops is None:
         specs = sample_specs(n, seed, h, w, k)
     else:
-        from archtools.cli.commands_budget import sample_specs_under_budget, to_flops
+        from archtools.budget import sample_specs_under_budget
+        from archtools.cli.commands_budget import to_flops
 
         budget = to_flops(budget_gflops, "--budget-gflops")
         specs = sample_specs_under_budget(n, seed, h, w, k, budget)
@@ -165,8 +171,4 @@ def sample(
     typer.echo(f"wrote {n} specs to {out}", err=True)
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``validate``, ``sample`` and the ``spec`` group to the main app."""
-    app.command("validate")(validate)
-    app.command("sample")(sample)
-    app.add_typer(spec_app, name="spec")
+app.add_typer(spec_app, name="spec")
