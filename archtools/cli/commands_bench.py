@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from archtools.bench.supernet import DEFAULT_STEPS, DEFAULT_WARMUP
+from archtools.cli import commands_data
 from archtools.cli.common import FORMAT_OPTION
 from archtools.cli.output import Format, Output, Table, emit
 
@@ -160,6 +161,7 @@ def bench_supernet(
     emit(Output(data=res, tables=[Table(cols, rows)], summary=summary), fmt)
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools bench`` to the main app."""
-    app.add_typer(bench_app, name="bench")
+app = typer.Typer()
+"""The commands of this module (the ``bench`` group), added to the main app by ``cli.main``."""
+bench_app.add_typer(commands_data.bench_commands)
+app.add_typer(bench_app, name="bench")

@@ -15,6 +15,8 @@ from archtools.cli.common import FORMAT_OPTION
 from archtools.cli.output import Format, Output, Table, emit
 
 data_app = typer.Typer(help="Look at training data as the loader makes it.", no_args_is_help=True)
+bench_commands = typer.Typer()
+"""``bench data``: merged into the ``bench`` group by :mod:`archtools.cli.commands_bench`."""
 
 DATA_HELP = "Data directory (default: synthetic scenes made in memory)."
 LAYOUT_HELP = "Data layout: synthetic, folder (keypoints.json), bop (LINEMOD) or speedplus."
@@ -129,6 +131,7 @@ def show(
     )
 
 
+@bench_commands.command("data")
 def bench_data(
     out: Path = typer.Option(
         Path("reports") / "bench-data.md", "--out", "-o", help="Markdown report to write."
@@ -155,9 +158,6 @@ def bench_data(
     )
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools data`` and ``archtools bench data``."""
-    from archtools.cli.commands_bench import bench_app
-
-    app.add_typer(data_app, name="data")
-    bench_app.command("data")(bench_data)
+app = typer.Typer()
+"""The commands of this module (the ``data`` group), added to the main app by ``cli.main``."""
+app.add_typer(data_app, name="data")

@@ -55,90 +55,91 @@ def _tables(result: Any, layout: str) -> tuple[list[Table], list[tuple[str, str]
     return [Table(cols, rows, title="per object")], head
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools eval`` to the main app."""
+app = typer.Typer()
+"""The commands of this module (``eval``), added to the main app by ``cli.main``."""
 
-    @app.command("eval")
-    def eval_cmd(
-        spec: Path = typer.Argument(..., help="The network's spec file.", show_default=False),
-        weights: Path | None = typer.Option(
-            None, "--weights", "-w", help="Checkpoint ({'state_dict': ..., 'spec': ...})."
-        ),
-        data: Path = typer.Option(..., "--data", "-d", help="Data directory.", show_default=False),
-        layout: str = typer.Option("synthetic", "--layout", "-l", help=LAYOUT_HELP),
-        n: int | None = typer.Option(None, "--n", "-n", help="Evaluate at most N samples."),
-        split: str | None = typer.Option(None, "--split", help=SPLIT_HELP),
-        outputs: str | None = typer.Option(None, "--outputs", help=OUTPUTS_HELP),
-        decode: str = typer.Option("argmax", "--decode", help="argmax or soft_argmax."),
-        pnp: str = typer.Option("epnp", "--pnp", help="PnP solver: epnp or sqpnp."),
-        ransac: bool = typer.Option(False, "--ransac", help="RANSAC PnP."),
-        threshold: float = typer.Option(0.1, "--threshold", help="ADD(-S) threshold x diameter."),
-        batch_size: int = typer.Option(8, "--batch-size", "-b", help="Images per forward pass."),
-        device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-        random_init: bool = typer.Option(
-            False, "--random-init", help="No checkpoint: a seeded random network (a baseline)."
-        ),
-        seed: int = typer.Option(0, "--seed", help="Seed of --random-init."),
-        records: bool = typer.Option(False, "--records", help="Per-sample records in JSON."),
-        fmt: Format = FORMAT_OPTION,
-    ) -> None:
-        """Pose accuracy of a network: ADD(-S) per object and mean, or SPEED+ scores."""
-        from archtools.data.layouts import POSE_LAYOUTS, open_layout
-        from archtools.pose.decode import KINDS
-        from archtools.pose.pnp import PNP_METHODS
-        from archtools.spec import load_spec
 
-        _check_choice(layout, POSE_LAYOUTS, "--layout")
-        _check_choice(decode, ("argmax", "soft_argmax"), "--decode")
-        _check_choice(pnp, PNP_METHODS, "--pnp")
-        if outputs is not None:
-            _check_choice(outputs, KINDS, "--outputs")
-        if (weights is None) == (not random_init):
-            raise ArchtoolsError(
-                "give --weights CKPT, or --random-init for an untrained baseline (not both)",
-                where="--weights",
-            )
-        if batch_size < 1:
-            raise ArchtoolsError(f"must be >= 1, got {batch_size}", where="--batch-size")
-        arch = load_spec(spec)
-        h, w, k = arch.input.height, arch.input.width, arch.keypoints
-        dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split, limit=n)
-        if len(dataset) == 0:
-            raise ArchtoolsError("no samples to evaluate", where=str(data))
+@app.command("eval")
+def eval_cmd(
+    spec: Path = typer.Argument(..., help="The network's spec file.", show_default=False),
+    weights: Path | None = typer.Option(
+        None, "--weights", "-w", help="Checkpoint ({'state_dict': ..., 'spec': ...})."
+    ),
+    data: Path = typer.Option(..., "--data", "-d", help="Data directory.", show_default=False),
+    layout: str = typer.Option("synthetic", "--layout", "-l", help=LAYOUT_HELP),
+    n: int | None = typer.Option(None, "--n", "-n", help="Evaluate at most N samples."),
+    split: str | None = typer.Option(None, "--split", help=SPLIT_HELP),
+    outputs: str | None = typer.Option(None, "--outputs", help=OUTPUTS_HELP),
+    decode: str = typer.Option("argmax", "--decode", help="argmax or soft_argmax."),
+    pnp: str = typer.Option("epnp", "--pnp", help="PnP solver: epnp or sqpnp."),
+    ransac: bool = typer.Option(False, "--ransac", help="RANSAC PnP."),
+    threshold: float = typer.Option(0.1, "--threshold", help="ADD(-S) threshold x diameter."),
+    batch_size: int = typer.Option(8, "--batch-size", "-b", help="Images per forward pass."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    random_init: bool = typer.Option(
+        False, "--random-init", help="No checkpoint: a seeded random network (a baseline)."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of --random-init."),
+    records: bool = typer.Option(False, "--records", help="Per-sample records in JSON."),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Pose accuracy of a network: ADD(-S) per object and mean, or SPEED+ scores."""
+    from archtools.data.layouts import POSE_LAYOUTS, open_layout
+    from archtools.pose.decode import KINDS
+    from archtools.pose.pnp import PNP_METHODS
+    from archtools.spec import load_spec
 
-        import torch
-        from tqdm import tqdm
+    _check_choice(layout, POSE_LAYOUTS, "--layout")
+    _check_choice(decode, ("argmax", "soft_argmax"), "--decode")
+    _check_choice(pnp, PNP_METHODS, "--pnp")
+    if outputs is not None:
+        _check_choice(outputs, KINDS, "--outputs")
+    if (weights is None) == (not random_init):
+        raise ArchtoolsError(
+            "give --weights CKPT, or --random-init for an untrained baseline (not both)",
+            where="--weights",
+        )
+    if batch_size < 1:
+        raise ArchtoolsError(f"must be >= 1, got {batch_size}", where="--batch-size")
+    arch = load_spec(spec)
+    h, w, k = arch.input.height, arch.input.width, arch.keypoints
+    dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split, limit=n)
+    if len(dataset) == 0:
+        raise ArchtoolsError("no samples to evaluate", where=str(data))
 
-        from archtools.pose.evaluate import evaluate
-        from archtools.pose.model import heatmap_fn, load_network
+    import torch
+    from tqdm import tqdm
 
-        dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-        _check_choice(dev, ("cpu", "cuda"), "--device")
-        net, info = load_network(arch, weights, device=dev, seed=seed)
-        kind = outputs or info["outputs"] or "logits"
-        with tqdm(total=len(dataset), desc="eval", unit="img", file=sys.stderr,
-                  disable=not sys.stderr.isatty()) as bar:  # fmt: skip
-            result = evaluate(
-                heatmap_fn(net, dev), dataset, batch_size=batch_size,
-                decode=decode, kind=kind, pnp_method=pnp, ransac=ransac,  # type: ignore[arg-type]
-                threshold=threshold, progress=lambda done: bar.update(done - bar.n),
-            )  # fmt: skip
-        settings = {
-            "spec": str(spec), "compact_id": arch.compact_id(), "weights": info["weights"],
-            "random_init_seed": seed if random_init else None, "data": str(data),
-            "layout": layout, "split": split, "input": [h, w], "keypoints": k, "outputs": kind,
-            "decode": decode, "pnp": pnp, "ransac": ransac, "threshold": threshold,
-            "device": dev,
-        }  # fmt: skip
-        payload = result.as_dict()
-        if not records:
-            payload.pop("records")
-        tables, head = _tables(result, layout)
-        summ = result.summary()
-        summary = [
-            ("network", f"{arch.name} ({info['weights'] or f'random init, seed {seed}'})"),
-            ("data", f"{layout} {data} ({summ['n']} samples, {h}x{w}, K = {k})"),
-            *head,
-            ("PnP failures", str(summ["failures"])),
-        ]
-        emit(Output(data={"settings": settings, **payload}, tables=tables, summary=summary), fmt)
+    from archtools.pose.evaluate import evaluate
+    from archtools.pose.model import heatmap_fn, load_network
+
+    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    _check_choice(dev, ("cpu", "cuda"), "--device")
+    net, info = load_network(arch, weights, device=dev, seed=seed)
+    kind = outputs or info["outputs"] or "logits"
+    with tqdm(total=len(dataset), desc="eval", unit="img", file=sys.stderr,
+              disable=not sys.stderr.isatty()) as bar:  # fmt: skip
+        result = evaluate(
+            heatmap_fn(net, dev), dataset, batch_size=batch_size,
+            decode=decode, kind=kind, pnp_method=pnp, ransac=ransac,  # type: ignore[arg-type]
+            threshold=threshold, progress=lambda done: bar.update(done - bar.n),
+        )  # fmt: skip
+    settings = {
+        "spec": str(spec), "compact_id": arch.compact_id(), "weights": info["weights"],
+        "random_init_seed": seed if random_init else None, "data": str(data),
+        "layout": layout, "split": split, "input": [h, w], "keypoints": k, "outputs": kind,
+        "decode": decode, "pnp": pnp, "ransac": ransac, "threshold": threshold,
+        "device": dev,
+    }  # fmt: skip
+    payload = result.as_dict()
+    if not records:
+        payload.pop("records")
+    tables, head = _tables(result, layout)
+    summ = result.summary()
+    summary = [
+        ("network", f"{arch.name} ({info['weights'] or f'random init, seed {seed}'})"),
+        ("data", f"{layout} {data} ({summ['n']} samples, {h}x{w}, K = {k})"),
+        *head,
+        ("PnP failures", str(summ["failures"])),
+    ]
+    emit(Output(data={"settings": settings, **payload}, tables=tables, summary=summary), fmt)

@@ -28,105 +28,105 @@ def convention_option() -> str:
     return option
 
 
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools flops`` and ``archtools conventions`` to the main app."""
+app = typer.Typer()
+"""The commands of this module (``flops``, ``conventions``), added to the main app."""
 
-    @app.command("flops")
-    def flops(
-        spec: Path = typer.Argument(
-            ..., help="Discrete-architecture spec (archtools.arch/1 JSON)."
-        ),
-        resolution: str | None = typer.Option(
-            None, "--resolution", "-r", help=RESOLUTION_HELP + " Default: the spec's input."
-        ),
-        convention: str = convention_option(),
-        training: bool = typer.Option(
-            False,
-            "--training",
-            help="Count training mode (batch norm in training, for the dialects whose tool "
-            "honours the mode).",
-        ),
-        compare: bool = typer.Option(
-            False,
-            "--compare",
-            help="Every dialect's total, its ratio to fvcore and the difference per op kind "
-            "with both rules (analytic, no torch).",
-        ),
-        verify: bool = typer.Option(
-            False,
-            "--verify",
-            help="Also build the network, trace it with fvcore and exit 1 on any mismatch.",
-        ),
-        fmt: Format = FORMAT_OPTION,
-    ) -> None:
-        """Per-layer FLOPs, params and share of total of a spec, analytic (no torch)."""
-        from archtools.flops import get_convention
-        from archtools.space.macro import parse_resolution
-        from archtools.spec import load_spec
 
-        sp = load_spec(spec)
-        h, w = parse_resolution(resolution) if resolution else (sp.input.height, sp.input.width)
-        if compare:
-            from archtools.flops.compare import compare_dialects
+@app.command("flops")
+def flops(
+    spec: Path = typer.Argument(..., help="Discrete-architecture spec (archtools.arch/1 JSON)."),
+    resolution: str | None = typer.Option(
+        None, "--resolution", "-r", help=RESOLUTION_HELP + " Default: the spec's input."
+    ),
+    convention: str = convention_option(),
+    training: bool = typer.Option(
+        False,
+        "--training",
+        help="Count training mode (batch norm in training, for the dialects whose tool "
+        "honours the mode).",
+    ),
+    compare: bool = typer.Option(
+        False,
+        "--compare",
+        help="Every dialect's total, its ratio to fvcore and the difference per op kind "
+        "with both rules (analytic, no torch).",
+    ),
+    verify: bool = typer.Option(
+        False,
+        "--verify",
+        help="Also build the network, trace it with fvcore and exit 1 on any mismatch.",
+    ),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Per-layer FLOPs, params and share of total of a spec, analytic (no torch)."""
+    from archtools.flops import get_convention
+    from archtools.space.macro import parse_resolution
+    from archtools.spec import load_spec
 
-            c = compare_dialects(sp.to_arch(), h, w, sp.keypoints, training)
-            tables = [Table(cols, rows, title) for title, cols, rows in c.tables]
-            emit(Output(data=c.data, tables=tables, summary=c.summary), fmt)
-            return
-        from archtools.flops.format import cost_table
+    sp = load_spec(spec)
+    h, w = parse_resolution(resolution) if resolution else (sp.input.height, sp.input.width)
+    if compare:
+        from archtools.flops.compare import compare_dialects
 
-        conv = get_convention(convention).name
-        t = cost_table(
-            sp.to_arch(),
-            h,
-            w,
-            sp.keypoints,
-            conv,
-            name=sp.name,
-            source=str(spec),
-            training=training,
-        )
-        out = Output(data=t.data, tables=[Table(t.columns, t.rows)], summary=t.summary)
-        if verify:
-            from archtools.verify import verify_arch
+        c = compare_dialects(sp.to_arch(), h, w, sp.keypoints, training)
+        tables = [Table(cols, rows, title) for title, cols, rows in c.tables]
+        emit(Output(data=c.data, tables=tables, summary=c.summary), fmt)
+        return
+    from archtools.flops.format import cost_table
 
-            rep = verify_arch(sp.to_arch(), h, w, sp.keypoints)
-            out.data["verify"] = {
-                "ok": rep.ok,
-                "checks": len(rep.checks),
-                "mismatches": [c.__dict__ for c in rep.mismatches],
-            }
-            out.summary.append(("verify", rep.summary()))
-            if conv != "fvcore":
-                out.summary.append(("note", "verification compares the fvcore convention"))
-            emit(out, fmt)
-            if not rep.ok:
-                first = rep.mismatches[0]
-                raise ArchtoolsFailure(
-                    f"{len(rep.mismatches)} mismatches against fvcore, e.g. {first.item} "
-                    f"{first.quantity}: analytic {first.analytic} != fvcore {first.measured}"
-                )
-            return
+    conv = get_convention(convention).name
+    t = cost_table(
+        sp.to_arch(),
+        h,
+        w,
+        sp.keypoints,
+        conv,
+        name=sp.name,
+        source=str(spec),
+        training=training,
+    )
+    out = Output(data=t.data, tables=[Table(t.columns, t.rows)], summary=t.summary)
+    if verify:
+        from archtools.verify import verify_arch
+
+        rep = verify_arch(sp.to_arch(), h, w, sp.keypoints)
+        out.data["verify"] = {
+            "ok": rep.ok,
+            "checks": len(rep.checks),
+            "mismatches": [c.__dict__ for c in rep.mismatches],
+        }
+        out.summary.append(("verify", rep.summary()))
+        if conv != "fvcore":
+            out.summary.append(("note", "verification compares the fvcore convention"))
         emit(out, fmt)
+        if not rep.ok:
+            first = rep.mismatches[0]
+            raise ArchtoolsFailure(
+                f"{len(rep.mismatches)} mismatches against fvcore, e.g. {first.item} "
+                f"{first.quantity}: analytic {first.analytic} != fvcore {first.measured}"
+            )
+        return
+    emit(out, fmt)
 
-    @app.command("conventions")
-    def conventions(
-        report: Path | None = typer.Option(
-            None,
-            "--report",
-            help="Instead, write the dialects page (e.g. reports/flops-dialects.md): the demo "
-            "architecture and samples at the paper's budgets, counted in every dialect.",
-        ),
-        fmt: Format = FORMAT_OPTION,
-    ) -> None:
-        """List the FLOPs conventions (dialects): tool, version, mode, rules and known bugs."""
-        if report is not None:
-            from archtools.bench.flops import write_dialects_report
 
-            write_dialects_report(report)
-            emit(Output(data={"written": str(report)}, summary=[("written", str(report))]), fmt)
-            return
-        from archtools.flops.compare import conventions_table
+@app.command("conventions")
+def conventions(
+    report: Path | None = typer.Option(
+        None,
+        "--report",
+        help="Instead, write the dialects page (e.g. reports/flops-dialects.md): the demo "
+        "architecture and samples at the paper's budgets, counted in every dialect.",
+    ),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """List the FLOPs conventions (dialects): tool, version, mode, rules and known bugs."""
+    if report is not None:
+        from archtools.bench.flops import write_dialects_report
 
-        cols, rows, data = conventions_table()
-        emit(Output(data=data, tables=[Table(cols, rows)]), fmt)
+        write_dialects_report(report)
+        emit(Output(data={"written": str(report)}, summary=[("written", str(report))]), fmt)
+        return
+    from archtools.flops.compare import conventions_table
+
+    cols, rows, data = conventions_table()
+    emit(Output(data=data, tables=[Table(cols, rows)]), fmt)

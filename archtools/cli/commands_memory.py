@@ -20,6 +20,11 @@ MIB = 2**20
 GIB = 2**30
 
 
+app = typer.Typer()
+"""The commands of this module (``memory``), added to the main app by ``cli.main``."""
+
+
+@app.command("memory")
 def memory_command(
     spec: Path | None = typer.Argument(
         None, help="Discrete architecture spec (JSON); omit with --supernet.", exists=True
@@ -87,8 +92,3 @@ def memory_command(
     title = f"saved activations, {h}x{w}, batch {batch_size}, amp {amp}"
     table = Table(["part", "saved MiB", "recomputed"], rows, title=title)
     emit(Output(data=data, tables=[table], summary=summary), fmt)
-
-
-def register(app: typer.Typer) -> None:
-    """Attach ``archtools memory`` to the main app."""
-    app.command("memory")(memory_command)
