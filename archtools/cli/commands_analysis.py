@@ -24,7 +24,6 @@ import typer
 from archtools.cli.common import FORMAT_OPTION
 from archtools.cli.output import Format, Output, Table, emit, say
 from archtools.errors import ArchtoolsError
-from archtools.flops import GFLOP
 from archtools.space.macro import parse_resolution
 
 app = typer.Typer()
@@ -65,22 +64,6 @@ def _notes(trace: Any) -> None:
         _say(f"note: {n}")
 
 
-def _layer_rows(spec: Any) -> list[list[Any]]:
-    from archtools.analysis.diff import spec_cost
-
-    cost = spec_cost(spec)
-    return [
-        [
-            i,
-            ", ".join(spec.layers[i]),
-            len(spec.layers[i]),
-            cost.layer_flops(i) / 1e6,
-            cost.layer_params(i),
-        ]
-        for i in range(len(spec.layers))
-    ]
-
-
 @app.command("trace")
 def trace_summary(
     run: Path = typer.Argument(..., help=RUN_HELP, show_default=False),
@@ -90,22 +73,12 @@ def trace_summary(
 ) -> None:
     """Summary of a run's gate trace: steps, damage, gate, budget, polarisation, flips, FLOPs."""
     from archtools.analysis.metrics import compute_metrics
+    from archtools.analysis.report_tables import trace_data, trace_layer_table, trace_summary
 
     t = _trace(run, resolution)
     m = compute_metrics(t, threshold)
-    data = {
-        "info": t.info.as_dict(),
-        "damage": [d.as_dict() for d in t.damage],
-        "notes": t.notes,
-        "summary": m.summary,
-    }
-    rows = [
-        [i, int(n), int((t.weights[-1, i] >= threshold).sum())]
-        for i, n in enumerate(m.gates[m.gates["layer"] < 16].groupby("layer")["flips"].sum())
-    ]
-    summary = [(k, str(v)) for k, v in m.summary.items() if not isinstance(v, list | dict)]
-    summary += [(f"damage {k}", d.message()) for k, d in enumerate(t.damage, 1)]
-    emit(Output(data, [Table(["layer", "flips", "kept"], rows, "per layer")], summary), fmt)
+    cols, rows = trace_layer_table(t, m, threshold)
+    emit(Output(trace_data(t, m), [Table(cols, rows, "per layer")], trace_summary(t, m)), fmt)
     if fmt is not Format.json:
         _notes(t)
 
@@ -127,7 +100,9 @@ def discretize_cmd(
     ),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RES_HELP),
     fit: str = typer.Option(
-        "budget", "--fit", help="Fit to the run's budget (archtools.budget.fit): budget "
+        "budget",
+        "--fit",
+        help="Fit to the run's budget (archtools.budget.fit): budget "
         "(remove lowest-weight candidates until it fits), fill (then add back), or none.",
     ),
     fmt: Format = FORMAT_OPTION,
@@ -138,6 +113,7 @@ def discretize_cmd(
     With --format json the spec itself is printed (pipe it to a file, or use -o).
     """
     from archtools.analysis.discrete import discretize
+    from archtools.analysis.report_tables import spec_layer_table
     from archtools.budget.fit import fit_spec
     from archtools.spec import save_spec, spec_to_dict
 
@@ -169,7 +145,7 @@ def discretize_cmd(
     ]
     if output is not None:
         summary.append(("written", str(output)))
-    table = Table(["layer", "selected", "n", "MFLOPs", "params"], _layer_rows(spec))
+    table = Table(*spec_layer_table(spec))
     emit(Output(spec_to_dict(spec), [table], summary), fmt)
     if fmt is not Format.json:
         _notes(t)
@@ -300,57 +276,15 @@ def graph_cmd(
 
 
 def _diff_output(d: dict[str, Any]) -> Output:
-    rows = [
-        [
-            x["layer"],
-            x["stage"],
-            " ".join(x["added"]) or "-",
-            " ".join(x["removed"]) or "-",
-            len(x["kept"]),
-            x["jaccard"],
-            x["flops_delta"] / 1e6,
-            x["params_delta"],
-        ]
-        for x in d["layers"]
-    ]
-    summary = [
-        ("A", f"{d['a']['name']} ({d['a']['total_flops'] / GFLOP:.4f} GFLOPs)"),
-        ("B", f"{d['b']['name']} ({d['b']['total_flops'] / GFLOP:.4f} GFLOPs)"),
-        ("total GFLOPs delta (B - A)", f"{d['total_flops_delta'] / GFLOP:+.4f}"),
-        ("total params delta", f"{d['total_params_delta']:+,}"),
-        (
-            "fusion",
-            f"{d['fusion']['a']} -> {d['fusion']['b']}"
-            if d["fusion"]["changed"]
-            else f"{d['fusion']['a']} (unchanged)",
-        ),
-        *[("note", n) for n in d["notes"]],
-    ]
-    cols = ["layer", "stage", "added", "removed", "kept", "jaccard", "MFLOPs delta", "params delta"]
-    return Output(d, [Table(cols, rows)], summary)
+    from archtools.analysis.report_tables import diff_summary, diff_table
+
+    return Output(d, [Table(*diff_table(d))], diff_summary(d))
 
 
 def _consensus_output(c: dict[str, Any]) -> Output:
-    from archtools.analysis.diff import spec_cost
-    from archtools.spec import parse_spec
+    from archtools.analysis.report_tables import consensus_summary, consensus_table
 
-    maj = parse_spec(c["majority"])
-    rows = [
-        [
-            i,
-            " ".join(f"{k}:{v:.0%}" for k, v in sorted(f.items(), key=lambda kv: -kv[1])),
-            " ".join(maj.layers[i]),
-        ]
-        for i, f in enumerate(c["frequency"])
-    ]
-    summary = [
-        ("specs", str(c["n"])),
-        ("majority", c["majority_compact_id"]),
-        ("majority GFLOPs", f"{spec_cost(maj).total_flops / GFLOP:.4f}"),
-        ("fusion frequency", ", ".join(f"{k} {v:.0%}" for k, v in c["fusion_frequency"].items())),
-        *[("note", n) for n in c["notes"]],
-    ]
-    return Output(c, [Table(["layer", "selection frequency", "majority"], rows)], summary)
+    return Output(c, [Table(*consensus_table(c))], consensus_summary(c))
 
 
 @app.command("diff")
