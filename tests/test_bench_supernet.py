@@ -25,6 +25,7 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout)
     assert res["same_result"] is True
+    assert res["cpu"] == sb.cpu_info() and res["process_settings"]["same_as_search"] is True
     assert res["speedup"] == pytest.approx(res["naive_step_s"] / res["fast_step_s"])
     kinds = {r["kind"]: r for r in res["rows"]}
     assert len(kinds["naive"]["steps_s"]) == 2 and len(kinds["fast"]["steps_s"]) == 2
@@ -47,6 +48,7 @@ def test_bench_supernet_small(tmp_path: Path) -> None:
     assert kinds["fast"]["live_peak_mib"] < kinds["naive"]["live_peak_mib"]
     text = out.read_text()
     assert "speedup" in text and "live-tensor peak" in text and "| naive |" in text
+    assert "AVX-512" in text and "caches of cpu0" in text
 
 
 def test_bench_supernet_bad_steps(tmp_path: Path) -> None:

@@ -11,8 +11,16 @@ Configurations (batch 8, every candidate on every layer and all four fusions in 
 the supernet at 64 x 64 and 128 x 128, and at each size two discrete networks drawn uniformly
 (``archtools.budget.sampler``) among those whose FLOPs are within 1 % below the
 supernet's *expected* FLOPs: at the start of a search (every gate g(1) = 0.909, the fusion
-uniform) and at its end (the default budget, 40 % of the supernet). Figures go to
-``reports/bench-search.md``.
+uniform) and at its end (the default budget, 40 % of the supernet).
+
+The implementations (:func:`run_step_bench`): the whole search step of ``archtools search``
+(weights step + architecture step, traces written), ``impl: naive`` against ``impl: fast``, in
+float32 and under bf16 autocast (``amp: bf16``), at 64 x 64 and 128 x 128, batch 8. The four
+children of a size take their steps in turn (one step each, then the next round:
+:func:`archtools.bench.supernet._run_paced`), so a drift of the shared machine reaches all
+alike; each is a fresh interpreter with the process settings of ``archtools search``. A child
+whose step fails (e.g. an implementation that crashes under autocast) reports the error and
+takes no more steps. Figures go to ``reports/bench-search.md``.
 
 Example:
     >>> t = expected_targets(64)
@@ -25,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -37,6 +46,8 @@ from archtools.io import atomic_write_text
 SIZES = (64, 128)
 BATCH = 8
 KINDS = ("supernet", "discrete-start", "discrete-budget")
+STEP_VARIANTS = (("naive", "off"), ("fast", "off"), ("naive", "bf16"), ("fast", "bf16"))
+"""(impl, amp) of the children of :func:`run_step_bench`."""
 
 
 def _rss_mib() -> float:
@@ -57,8 +68,8 @@ def expected_targets(size: int) -> dict[str, float]:
 
 def pick_arch(size: int, target: float, seed: int = 0) -> Any:
     """A discrete architecture drawn uniformly among those with FLOPs in [0.99, 1] x target."""
-    from archtools.space import Arch
     from archtools.budget.sampler import sample_under_budget
+    from archtools.space import Arch
 
     masks, fusions = sample_under_budget(
         None, target, 1, size, size, rng=seed, min_flops=0.99 * target
@@ -80,7 +91,7 @@ def _child(kind: str, size: int, steps: int, warmup: int, threads: int) -> dict[
     base = _rss_mib()
     data = {"height": size, "width": size, "batch_size": BATCH, "train_size": 2 * BATCH,
             "val_size": BATCH, "steps": steps + warmup, "progress": False,
-            "checkpoint_every": 10_000, "device": "cpu"}  # fmt: skip
+            "checkpoint_every": 10_000, "device": "cpu", "impl": "naive"}  # fmt: skip
     rt = Runtime.create("cpu", "off")
     with tempfile.TemporaryDirectory() as tmp:
         runner: Any
@@ -127,24 +138,196 @@ def run_search_bench(
     return {"rows": rows, "steps": steps, "warmup": warmup, "threads": threads}
 
 
-def write_search_report(res: dict[str, Any], path: str | Path) -> None:
-    """Write the Markdown report."""
+def _search_config(
+    size: int,
+    steps: int,
+    impl: str,
+    amp: str,
+    threads: int,
+    device: str = "cpu",
+    batch: int = BATCH,
+    extra: dict[str, Any] | None = None,
+) -> Any:
+    from archtools.search.config import build_search_config
+
+    return build_search_config({
+        "height": size, "width": size, "batch_size": batch, "train_size": 2 * batch,
+        "val_size": batch, "steps": steps, "progress": False, "checkpoint_every": 10_000,
+        "device": device, "impl": impl, "amp": amp, "num_threads": threads, **(extra or {}),
+    })  # fmt: skip
+
+
+def _step_child(args: dict[str, Any]) -> dict[str, Any]:
+    """A paced child: one ``Search.train_step`` per ``go`` line, ``ready`` after each.
+
+    ``args``: impl, amp, size, steps, warmup, threads; optional device (default cpu), batch
+    and extra config keys. On CUDA the steps are synchronised and the peak of
+    ``torch.cuda.max_memory_allocated`` is reported.
+    """
+    import torch
+
+    from archtools.bench.supernet import apply_process_settings
+    from archtools.search.trainer import Search
+
+    settings = apply_process_settings()
+    torch.set_num_threads(args["threads"])
+    device, batch = args.get("device", "cpu"), args.get("batch", BATCH)
+    cuda = device.startswith("cuda")
+    total = args["warmup"] + args["steps"]
+    walls: list[float] = []
+    starts: list[float] = []
+    error = None
+    base = _rss_mib()
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = _search_config(args["size"], total, args["impl"], args["amp"], args["threads"],
+                             device, batch, args.get("extra"))  # fmt: skip
+        search: Any = None
+        try:
+            search = Search(cfg, Path(tmp) / "run")
+        except Exception as exc:  # reported, not raised: the other children go on
+            error = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+        for s in range(1, total + 2):
+            print(json.dumps({"ready": len(walls)}), flush=True)
+            if sys.stdin.readline().strip() != "go":
+                raise SystemExit(1)
+            if s > total:
+                break
+            if error is not None:
+                continue
+            starts.append(time.time())
+            t = time.perf_counter()
+            try:
+                search.train_step(s)
+                if cuda:
+                    torch.cuda.synchronize()
+            except Exception as exc:  # e.g. out of memory, or an implementation's crash
+                error = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+                continue
+            walls.append(time.perf_counter() - t)
+        if search is not None:
+            search.lock.release()  # a run releases it at its end; here steps are taken by hand
+    timed = walls[args["warmup"] :]
+    res = {
+        "impl": args["impl"], "amp": args["amp"], "size": args["size"], "batch": batch,
+        "device": device, "kind": f"{args['impl']}-{args['amp']}", "threads": args["threads"],
+        "step_s": statistics.median(timed) if timed else None, "steps_s": timed,
+        "starts": starts, "error": error, "peak_mib": _rss_mib(), "base_mib": base,
+        "process_settings": settings,
+    }  # fmt: skip
+    if cuda:
+        res["cuda_peak_bytes"] = torch.cuda.max_memory_allocated()
+    return res
+
+
+def _step_child_cmd(args: dict[str, Any]) -> tuple[list[str], dict[str, str]]:
+    cmd = [sys.executable, "-m", "archtools.bench.search", "--step-child", json.dumps(args)]
+    return cmd, {**os.environ, "OMP_NUM_THREADS": str(args["threads"])}
+
+
+def run_step_bench(
+    sizes: tuple[int, ...] = SIZES,
+    steps: int = 2,
+    warmup: int = 1,
+    threads: int | None = None,
+    variants: tuple[tuple[str, str], ...] = STEP_VARIANTS,
+    batch: int = BATCH,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The whole search step, naive against fast, float32 and bf16, children in turn.
+
+    ``batch`` and ``extra`` (more config keys, e.g. a restricted ``candidates`` list) are for
+    quick runs; the report's figures use the defaults.
+    """
+    from archtools.bench.supernet import _run_paced, cpu_info
+
+    threads = threads or (os.cpu_count() or 1)
+    rows: list[dict[str, Any]] = []
+    for size in sizes:
+        group = [{"impl": impl, "amp": amp, "size": size, "steps": steps, "warmup": warmup,
+                  "threads": threads, "batch": batch, "extra": extra or {}}
+                 for impl, amp in variants]  # fmt: skip
+        rows += _run_paced(group, _step_child_cmd)
+    ratios = {}
+    for size in sizes:
+        for amp in dict.fromkeys(a for _, a in variants):
+            by = {r["impl"]: r for r in rows if r["size"] == size and r["amp"] == amp}
+            if {"naive", "fast"} <= set(by) and by["naive"]["step_s"] and by["fast"]["step_s"]:
+                pairs = zip(by["naive"]["steps_s"], by["fast"]["steps_s"], strict=False)
+                ratios[f"{size}-{amp}"] = {
+                    "speedup": by["naive"]["step_s"] / by["fast"]["step_s"],
+                    "speedup_pairs": statistics.median(a / b for a, b in pairs),
+                }
+    return {"rows": rows, "speedups": ratios, "steps": steps, "warmup": warmup, "batch": batch,
+            "threads": threads, "cpu": cpu_info()}  # fmt: skip
+
+
+def step_report_lines(res: dict[str, Any]) -> list[str]:
+    """The Markdown section of :func:`run_step_bench`'s figures."""
+    from archtools.bench.supernet import cpu_line
+
+    lines = [
+        "## The whole search step: fused against naive, float32 and bf16",
+        "",
+        f"`archtools bench search --part impl`: {cpu_line(res['cpu'])}; {res['threads']} torch "
+        f"threads; batch {res.get('batch', BATCH)}; median of {res['steps']} timed steps after "
+        f"{res['warmup']} "
+        "warm-up; a step is `Search.train_step` (weights step + architecture step, traces "
+        "written), the children of a size taking their steps in turn, with the process "
+        "settings of `archtools search`.",
+        "",
+        "| input | impl | amp | s / step | peak RSS (MiB) | error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        t = "-" if r["step_s"] is None else f"{r['step_s']:.3f}"
+        lines.append(f"| {r['size']}x{r['size']} | {r['impl']} | {r['amp']} | {t} | "
+                     f"{r['peak_mib']:.0f} | {r['error'] or ''} |")  # fmt: skip
+    lines.append("")
+    for key, v in res["speedups"].items():
+        size, amp = key.split("-")
+        lines.append(
+            f"- {size}x{size}, amp {amp}: naive / fast **{v['speedup']:.2f}** (median "
+            f"ratio of the steps taken one after the other: {v['speedup_pairs']:.2f})"
+        )
+    lines.append("")
+    return lines
+
+
+def write_search_report(
+    res: dict[str, Any] | None, path: str | Path, step: dict[str, Any] | None = None
+) -> None:
+    """Write the Markdown report: the discrete comparison (``res``), the implementations
+    (``step``: :func:`run_step_bench`), or both."""
     from archtools.bench.flops import machine_line
 
     lines = [
-        "# Benchmark: naive supernet search step vs discrete networks (CPU)",
+        "# Benchmark: the supernet search step (CPU)",
         "",
-        "Generated by `archtools bench search` on " + machine_line() + f"; torch threads: "
-        f"{res['threads']}; batch {BATCH}; {res['steps']} timed steps after {res['warmup']} "
-        "warm-up per configuration, each in a fresh interpreter. Peak memory: `ru_maxrss` at "
-        "the end minus just after the imports (model, optimiser state, data, activations).",
+        "Generated by `archtools bench search` on " + machine_line() + ".",
         "",
-        "A supernet step is the trainer's whole search step (weights step on a train batch + "
-        "architecture step on a validation batch: two forward/backward passes through all 304 "
-        "candidate blocks and all four fusions); a discrete step is one training step. The "
-        "discrete networks are drawn uniformly among those within 1 % below the supernet's "
-        "expected FLOPs at the start of a search (`discrete-start`, every gate g(1) = 0.909) "
-        "and at its default budget (`discrete-budget`, 40 % of the supernet).",
+    ]
+    if step is not None:
+        lines += step_report_lines(step)
+    if res is not None:
+        lines += _discrete_lines(res)
+    atomic_write_text(path, "\n".join(lines))
+
+
+def _discrete_lines(res: dict[str, Any]) -> list[str]:
+    lines = [
+        "## The naive supernet search step against discrete networks",
+        "",
+        f"torch threads: {res['threads']}; batch {BATCH}; {res['steps']} timed steps after "
+        f"{res['warmup']} warm-up per configuration, each in a fresh interpreter. Peak memory: "
+        "`ru_maxrss` at the end minus just after the imports (model, optimiser state, data, "
+        "activations).",
+        "",
+        "A supernet step is the trainer's whole search step with `impl: naive` (weights step on "
+        "a train batch + architecture step on a validation batch: two forward/backward passes "
+        "through all 304 candidate blocks and all four fusions); a discrete step is one "
+        "training step. The discrete networks are drawn uniformly among those within 1 % below "
+        "the supernet's expected FLOPs at the start of a search (`discrete-start`, every gate "
+        "g(1) = 0.909) and at its default budget (`discrete-budget`, 40 % of the supernet).",
         "",
         "| input | network | GFLOPs (fwd) | params (M) | s / step | steps / s | x supernet "
         "time | setup (MiB) | peak (MiB) |",
@@ -161,14 +344,16 @@ def write_search_report(res: dict[str, Any], path: str | Path) -> None:
         "GFLOPs of the supernet: every candidate and fusion (what a naive step computes); its "
         "expected FLOPs at the start of a search are those of `discrete-start`. The machine is "
         "shared with other jobs, so times are indicative; the ratios within a size are the "
-        "figure to read. Making the supernet step fast is a separate issue.",
+        "figure to read.",
         "",
     ]
-    atomic_write_text(path, "\n".join(lines))
+    return lines
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--child":
+    if len(sys.argv) == 3 and sys.argv[1] == "--step-child":
+        print(json.dumps(_step_child(json.loads(sys.argv[2]))))
+    elif len(sys.argv) == 3 and sys.argv[1] == "--child":
         kind, size, steps, warmup, threads = json.loads(sys.argv[2])
         print(json.dumps(_child(kind, int(size), int(steps), int(warmup), int(threads))))
     else:

@@ -33,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -49,6 +50,73 @@ DEFAULT_STEPS = 4
 DEFAULT_WARMUP = 2
 """Untimed steps per child first: the second step of a fresh process still runs up to 1.5x
 slower than later ones."""
+RETAIN_FREED_MEMORY = False
+"""Whether the bench children set glibc's allocator to keep freed memory
+(:func:`archtools.nn.fused.ops.retain_freed_memory`). ``archtools search`` does not, so neither
+do the children: the figures are what a search gets (``reports/bench-supernet.md`` measures
+the setting on its own)."""
+
+
+def apply_process_settings(retain_memory: bool = RETAIN_FREED_MEMORY) -> dict[str, Any]:
+    """The process settings of a bench child (those of ``archtools search``, by default).
+
+    ``retain_memory`` True sets glibc's allocator to keep freed memory (a measurement of that
+    setting alone); the default leaves the allocator as ``archtools search`` does.
+    """
+    done = False
+    if retain_memory:
+        from archtools.nn.fused.ops import retain_freed_memory
+
+        done = retain_freed_memory()
+    return {"retain_freed_memory": done}
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text().strip()
+    except OSError:
+        return ""
+
+
+def cpu_info() -> dict[str, Any]:
+    """This machine's CPU: model, vector features and cache sizes (Linux ``/proc``, ``/sys``).
+
+    Example:
+        >>> info = cpu_info()
+        >>> {"model", "avx512f", "avx2", "fma", "caches"} <= set(info)
+        True
+    """
+    import platform
+
+    model = platform.processor() or platform.machine()
+    flags: set[str] = set()
+    for line in _read(Path("/proc/cpuinfo")).splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and model in ("", platform.machine(), "x86_64"):
+            model = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    caches = {}
+    for index in sorted(Path("/sys/devices/system/cpu/cpu0/cache").glob("index*")):
+        level, kind = _read(index / "level"), _read(index / "type")
+        name = f"L{level}" + {"Data": "d", "Instruction": "i"}.get(kind, "")
+        shared = _read(index / "shared_cpu_list")
+        caches[name] = f"{_read(index / 'size')} (cpu0; shared by cpus {shared})"
+    return {
+        "model": model, "cpus": os.cpu_count(), "avx512f": "avx512f" in flags,
+        "avx512_features": sorted(f for f in flags if f.startswith("avx512")),
+        "avx2": "avx2" in flags, "fma": "fma" in flags, "caches": caches,
+    }  # fmt: skip
+
+
+def cpu_line(info: dict[str, Any]) -> str:
+    """One line for a report: model, AVX-512 / AVX2 / FMA, caches."""
+    yes = {True: "yes", False: "no"}
+    caches = ", ".join(f"{k} {v.split(' ')[0]}" for k, v in info["caches"].items())
+    return (
+        f"CPU {info['model']} ({info['cpus']} CPUs): AVX-512 {yes[info['avx512f']]}, AVX2 "
+        f"{yes[info['avx2']]}, FMA {yes[info['fma']]}; caches of cpu0: {caches}"
+    )
 
 
 def _rss_mib() -> float:
@@ -66,8 +134,8 @@ def survivors(per_layer: int = 3, seed: int = 0) -> list[list[str]]:
 
 def _build(kind: str, keep: list[list[str]], checkpoint: str, split_mb: Any = "default") -> Any:
     from archtools.nn.fused.layer import DEFAULT_SPLIT_MB, to_fast
-    from archtools.search.prune import CandidatePruner
     from archtools.nn.network import Network
+    from archtools.search.prune import CandidatePruner
 
     names = keep if kind.startswith("survivors") else None
     net = Network(None, KEYPOINTS, names)
@@ -93,12 +161,10 @@ def _child(args: dict[str, Any]) -> dict[str, Any]:
     import torch
     import torch.nn.functional as F
 
-    from archtools.nn.fused.ops import retain_freed_memory
     from archtools.space.shapes import propagate
 
     kind, device = args["kind"], args["device"]
-    if args.get("retain_memory", True):
-        retain_freed_memory()  # the same allocator settings for every implementation
+    apply_process_settings(args.get("retain_memory", RETAIN_FREED_MEMORY))
     torch.set_num_threads(args["threads"])
     torch.manual_seed(0)
     keep = survivors(3, 0)
@@ -281,18 +347,23 @@ def _child_cmd(args: dict[str, Any]) -> tuple[list[str], dict[str, str]]:
     return cmd, {**os.environ, "OMP_NUM_THREADS": str(args["threads"])}
 
 
-def _run_paced(args: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _run_paced(
+    args: list[dict[str, Any]],
+    child_cmd: Callable[[dict[str, Any]], tuple[list[str], dict[str, str]]] | None = None,
+) -> list[dict[str, Any]]:
     """Children that take their steps in turn (one step of each, then the next, ...).
 
     Each child builds its model and data, then runs one step per ``go`` line the parent
     writes and reports ``ready`` after it; so the children's steps interleave in time and
     never overlap, and each keeps its own peak memory. Returns their results, in order.
+    ``child_cmd`` builds a child's command line and environment (default: this module's
+    children; :mod:`archtools.bench.search` passes its own).
     """
     with contextlib.ExitStack() as stack:
         errs = [stack.enter_context(tempfile.TemporaryFile("w+")) for _ in args]
         procs: list[subprocess.Popen[str]] = []
         for a, err in zip(args, errs, strict=True):
-            cmd, env = _child_cmd({**a, "paced": True})
+            cmd, env = (child_cmd or _child_cmd)({**a, "paced": True})
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=err, text=True, env=env)  # fmt: skip
             stack.callback(_reap, proc)
@@ -350,7 +421,7 @@ def run_supernet_bench(
     threads: int | None = None,
     device: str = "cpu",
     checkpoint: str = "lean",
-    retain_memory: bool = True,
+    retain_memory: bool = RETAIN_FREED_MEMORY,
 ) -> dict[str, Any]:
     """Run naive, fast, pruned and survivors-only children; return the figures.
 
@@ -394,7 +465,9 @@ def run_supernet_bench(
     import torch
 
     return {
-        **common, "torch": torch.__version__, "cpu_count": os.cpu_count(),
+        **common, "torch": torch.__version__, "cpu_count": os.cpu_count(), "cpu": cpu_info(),
+        "process_settings": {"retain_freed_memory": retain_memory, "same_as_search":
+                             retain_memory == RETAIN_FREED_MEMORY},
         "rows": list(rows.values()),
         "naive_step_s": nv["step_s"], "fast_step_s": fa["step_s"],
         "speedup": nv["step_s"] / fa["step_s"],
@@ -413,6 +486,62 @@ def run_supernet_bench(
         "survivors_step_s": sv,
         "pruned_ratio": rows["pruned"]["step_s"] / sv,
     }  # fmt: skip
+
+
+def run_allocator_bench(
+    height: int = 128,
+    width: int = 128,
+    batch: int = 8,
+    steps: int = 3,
+    warmup: int = 1,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    """The allocator setting alone: each implementation with and without it, all in turn.
+
+    Four children (naive and fast, each with glibc's allocator set to keep freed memory and
+    without) take their steps in turn; ``ratio_<impl>`` is the median over the rounds of the
+    step without the setting over the step with it (above 1: the setting helps).
+    """
+    threads = threads or (os.cpu_count() or 1)
+    common = {"height": height, "width": width, "batch": batch, "steps": steps,
+              "warmup": warmup, "threads": threads, "device": "cpu", "checkpoint": "lean",
+              "dump": None, "profile": False}  # fmt: skip
+    variants = [(k, r) for k in ("naive", "fast") for r in (True, False)]
+    rows = _run_paced([{**common, "kind": k, "retain_memory": r} for k, r in variants])
+    out: dict[str, Any] = {**common, "rows": []}
+    for (kind, retain), row in zip(variants, rows, strict=True):
+        out["rows"].append({"kind": kind, "retain_freed_memory": retain,
+                            "step_s": row["step_s"], "steps_s": row["steps_s"],
+                            "step_cpu_s": row["step_cpu_s"],
+                            "peak_net_mib": row["peak_net_mib"]})  # fmt: skip
+    for kind in ("naive", "fast"):
+        on, off = (r for r in out["rows"] if r["kind"] == kind)
+        pairs = zip(off["steps_s"], on["steps_s"], strict=True)
+        out[f"ratio_{kind}"] = statistics.median(a / b for a, b in pairs)
+    return out
+
+
+def _allocator_lines(a: dict[str, Any]) -> list[str]:
+    lines = [
+        "## The allocator setting alone",
+        "",
+        f"`archtools bench supernet --allocator-check`: {a['height']}x{a['width']}, batch "
+        f"{a['batch']}, four children taking their steps in turn (median of {a['steps']} "
+        f"after {a['warmup']} warm-up):",
+        "",
+        "| implementation | keeps freed memory | s / step | CPU s / step | net MiB |",
+        "|---|---|---|---|---|",
+    ]
+    for r in a["rows"]:
+        lines.append(f"| {r['kind']} | {r['retain_freed_memory']} | {r['step_s']:.3f} | "
+                     f"{r['step_cpu_s']:.3f} | {r['peak_net_mib']:.0f} |")  # fmt: skip
+    lines += [
+        "",
+        f"- step without / with the setting (median ratio of the rounds): naive "
+        f"**{a['ratio_naive']:.3f}**, fast **{a['ratio_fast']:.3f}**",
+        "",
+    ]
+    return lines
 
 
 _CLASS_LABELS = {
@@ -474,6 +603,11 @@ def write_supernet_report(res: dict[str, Any], path: str | Path, notes: str = ""
         f"{res['warmup']} warm-up, each implementation in a fresh interpreter (naive and fast "
         f"taking their steps in turn); checkpointing `{res['checkpoint']}`.",
         "",
+        f"- {cpu_line(res['cpu'])}" if "cpu" in res else "- CPU: not recorded",
+        f"- process settings: glibc allocator set to keep freed memory: "
+        f"{res.get('process_settings', {}).get('retain_freed_memory', True)} (`archtools "
+        f"search` sets it: {RETAIN_FREED_MEMORY})",
+        "",
         "| implementation | s / step (wall) | CPU s / step | peak RSS (MiB) | net of model (MiB) |",
         "|---|---|---|---|---|",
     ]
@@ -512,6 +646,8 @@ def write_supernet_report(res: dict[str, Any], path: str | Path, notes: str = ""
             "",
         ]
     lines += _breakdown_lines(res)
+    if "allocator" in res:
+        lines += _allocator_lines(res["allocator"])
     if notes:
         lines += [notes, ""]
     atomic_write_text(path, "\n".join(lines))

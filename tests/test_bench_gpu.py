@@ -1,0 +1,53 @@
+"""`archtools bench gpu`: its note without CUDA, and its CPU dry mode end to end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from archtools.bench import gpu
+
+
+def _bench_gpu(*args: str) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "archtools", "bench", "gpu", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the note is for machines without CUDA")
+def test_without_cuda_one_line_and_exit_0(tmp_path: Path) -> None:
+    out = tmp_path / "bench-gpu.md"
+    proc = _bench_gpu("--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "no CUDA device" in proc.stdout and len(proc.stdout.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_dry_run_every_part(tmp_path: Path) -> None:
+    out = tmp_path / "bench-gpu.md"
+    proc = _bench_gpu("--dry-run", "--out", str(out), "--format", "json")
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res["dry_run"] is True and res["size"] == gpu.DRY.size
+    impls = {r["impl"] for r in res["steps"]}
+    assert impls == {"naive", gpu.default_impl()}
+    for r in res["steps"]:
+        assert r["error"] is None and r["step_s"] > 0 and len(r["steps_s"]) == 1
+        assert (r["estimate_bytes"] is None) == (r["impl"] != "naive")
+    rr = res["resume"]
+    # killed once step 1 was logged, resumed, and every step is in the trace once
+    assert rr["logged_at_kill"] >= gpu.DRY.kill_at and rr["resume_rc"] == 0
+    assert rr["logged_steps"] == list(range(1, gpu.DRY.steps + 1)) and rr["every_step_once"]
+    text = out.read_text()
+    assert "dry run on the CPU" in text and "every step logged exactly once: **True**" in text
+
+
+def test_logged_steps_reads_the_trace(tmp_path: Path) -> None:
+    assert gpu.logged_steps(tmp_path) == []
+    (tmp_path / "scalars.csv").write_text("step,epoch,loss\n1,0,0.5\n2,0,0.4\n")
+    assert gpu.logged_steps(tmp_path) == [1, 2]
