@@ -96,19 +96,67 @@ def bench_search(
     out: Path = typer.Option(
         REPORTS / "bench-search.md", "--out", "-o", help="Markdown report to write."
     ),
+    part: str = typer.Option(
+        "all",
+        "--part",
+        help="impl: the whole search step, fast against naive, float32 and bf16 (children in "
+        "turn); discrete: the naive supernet step against discrete networks; all: both.",
+    ),
     steps: int = typer.Option(2, "--steps", help="Timed steps per configuration."),
-    threads: int = typer.Option(1, "--threads", help="torch threads per configuration."),
+    warmup: int = typer.Option(1, "--warmup", help="Untimed steps first (per child)."),
+    threads: int | None = typer.Option(
+        None, "--threads", help="torch threads (default: 1 for discrete, all CPUs for impl)."
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
-    """Naive supernet search step vs discrete networks of its expected FLOPs (CPU, batch 8)."""
-    from archtools.bench.search import run_search_bench, write_search_report
+    """Search step at 64x64 and 128x128 (batch 8): fast vs naive, float32 and bf16; vs discrete."""
+    from archtools.bench.search import run_search_bench, run_step_bench, write_search_report
+    from archtools.errors import ArchtoolsError
 
-    res = run_search_bench(steps=steps, threads=threads)
-    write_search_report(res, out)
-    cols = ["input", "network", "GFLOPs", "s/step", "steps/s", "peak MiB"]
-    rows = [[r["size"], r["kind"], r["flops_g"], r["step_s"], r["steps_per_s"], r["peak_mib"]]
-            for r in res["rows"]]  # fmt: skip
-    emit(Output(data=res, tables=[Table(cols, rows)], summary=[("report", str(out))]), fmt)
+    if part not in ("impl", "discrete", "all"):
+        raise ArchtoolsError(f"--part must be impl, discrete or all, got {part!r}")
+    if steps < 1 or warmup < 0:
+        raise ArchtoolsError(f"--steps must be >= 1 and --warmup >= 0, got {steps} and {warmup}")
+    step, res = None, None
+    if part != "discrete":
+        step = run_step_bench(steps=steps, warmup=warmup, threads=threads)
+    if part != "impl":
+        res = run_search_bench(steps=steps, warmup=warmup, threads=threads or 1)
+    write_search_report(res, out, step)
+    cols = ["input", "network", "amp", "s/step", "peak MiB"]
+    rows = [[r["size"], f"supernet {r['impl']}", r["amp"], r["step_s"], r["peak_mib"]]
+            for r in (step or {}).get("rows", [])]  # fmt: skip
+    rows += [[r["size"], r["kind"], "off", r["step_s"], r["peak_mib"]]
+             for r in (res or {}).get("rows", [])]  # fmt: skip
+    data = {"impl": step, "discrete": res}
+    emit(Output(data=data, tables=[Table(cols, rows)], summary=[("report", str(out))]), fmt)
+
+
+@bench_app.command("gpu")
+def bench_gpu(
+    out: Path = typer.Option(REPORTS / "bench-gpu.md", "--out", "-o", help="Markdown report."),
+    dry_run: bool = typer.Option(
+        False,
+        "--dry-run",
+        help="Every part at a tiny size on the CPU (32x32, batch 2, bf16, 2 steps killed at 1).",
+    ),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """GPU check at 512x512 (5-8 min, one H100): steps, memory vs estimate, kill+resume, DDP."""
+    from archtools.bench.gpu import run_gpu_bench, write_gpu_report
+
+    res = run_gpu_bench(dry_run=dry_run)
+    if "skipped" in res:
+        emit(Output(data=res, summary=[("skipped", res["skipped"])]), fmt)
+        return
+    write_gpu_report(res, out)
+    cols = ["impl", "batch", "amp", "s/step", "peak GiB", "estimate GiB", "error"]
+    rows = [[r["impl"], r["batch"], r["amp"], r["step_s"],
+             (r.get("cuda_peak_bytes") or 0) / 2**30, (r.get("estimate_bytes") or 0) / 2**30,
+             r["error"] or ""] for r in res["steps"]]  # fmt: skip
+    summary = [("every step logged once", str(res["resume"]["every_step_once"])),
+               ("report", str(out))]  # fmt: skip
+    emit(Output(data=res, tables=[Table(cols, rows)], summary=summary), fmt)
 
 
 @bench_app.command("supernet")
@@ -131,10 +179,20 @@ def bench_supernet(
     checkpoint: str = typer.Option(
         "lean", "--checkpoint", help="Fast layers: lean (default), all, auto, none."
     ),
+    allocator_check: bool = typer.Option(
+        False,
+        "--allocator-check",
+        help="Also time each implementation with and without glibc's allocator set to keep "
+        "freed memory (four children in turn; a section of the report).",
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
-    """Naive vs fast supernet training step: time, peak memory, same result; after pruning."""
-    from archtools.bench.supernet import run_supernet_bench, write_supernet_report
+    """Naive vs fast supernet step: time, memory, same result, after pruning; CPU features."""
+    from archtools.bench.supernet import (
+        run_allocator_bench,
+        run_supernet_bench,
+        write_supernet_report,
+    )
     from archtools.errors import ArchtoolsError
     from archtools.nn.fused.layer import CHECKPOINT_MODES
     from archtools.space.macro import parse_resolution
@@ -152,6 +210,8 @@ def bench_supernet(
     if steps < 1 or warmup < 0:
         raise ArchtoolsError(f"--steps must be >= 1 and --warmup >= 0, got {steps} and {warmup}")
     res = run_supernet_bench(h, w, batch_size, steps, warmup, threads, device, checkpoint)
+    if allocator_check:
+        res["allocator"] = run_allocator_bench(h, w, batch_size, threads=threads)
     write_supernet_report(res, out)
     cols = ["implementation", "s/step", "CPU s/step", "peak MiB", "net MiB"]
     rows = [[r["kind"], r["step_s"], r["step_cpu_s"], r["peak_mib"], r["peak_net_mib"]]
