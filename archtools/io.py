@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import stat
 import sys
@@ -351,8 +352,6 @@ def loads_json(text: str, source: str | None = None) -> Any:
         ...     print(err.where, "|", err.message)
         a.json: $[0][0][0][0][0][0][0][0][0]...[0] | nesting deeper than 64 levels
     """
-    import json
-
     try:
         obj = json.loads(
             text,
@@ -392,13 +391,19 @@ def check_json_limits(obj: Any, where: str | None = None) -> None:
                 raise ArchtoolsError(_too_deep(), where=_at(where, path))
             items = value.items() if isinstance(value, dict) else enumerate(value)
             for k, v in items:
-                p = f"{path}[{k}]" if isinstance(value, list | tuple) else f"{path}.{k}"
+                p = f"{path}[{k}]" if isinstance(value, list | tuple) else path + _key(k)
                 stack.append((v, p, depth + 1))
         elif isinstance(value, int) and abs(value) >= _INT_CAP:
             raise ArchtoolsError(
                 f"integer with {_digits(value)} digits (at most {MAX_INT_DIGITS} read)",
                 where=_at(where, path),
             )
+
+
+def _key(k: Any) -> str:
+    """A key's step of a JSON path: ``.name``, or ``["any text"]`` (escaped, one line)."""
+    k = str(k)
+    return f".{k}" if k.isidentifier() else f"[{json.dumps(k, ensure_ascii=False)}]"
 
 
 def _at(where: str | None, path: str) -> str:
