@@ -14,19 +14,20 @@ import numpy as np
 import pytest
 from scipy.stats import chisquare
 
-from archtools.errors import ArchtoolsError
-from archtools.flops import space_costs
-from archtools.space import CANDIDATE_NAMES, Arch, SearchSpace
 from archtools.budget import (
     BudgetSampler,
     budget_binding,
     budget_report_section,
     count_under_budget,
     flops_distribution,
+    sample_specs_under_budget,
     sample_under_budget,
 )
 from archtools.budget._certified import direct_chain, tilted_fft_chain
 from archtools.budget.sums import space_sums, subset_masks, subset_sums
+from archtools.errors import ArchtoolsError
+from archtools.flops import arch_cost, space_costs
+from archtools.space import CANDIDATE_NAMES, Arch, SearchSpace
 
 H = W = 64  # tiny input: the cost table is cheap; FLOPs still span two decades
 
@@ -250,6 +251,28 @@ def test_report_section_states_the_counts() -> None:
     text = budget_report_section(64, 64)
     c = count_under_budget(None, 5 * 10**9, 64, 64)
     assert f"{c.count_lower:.6e}" in text and "| 10 |" in text
+
+
+def test_report_section_takes_its_budgets() -> None:
+    budgets = [0.015, 0.02]
+    text = budget_report_section(64, 64, budgets_gflops=budgets, title="Two budgets")
+    assert text.startswith("## Two budgets\n") and "| 5 |" not in text
+    for g in budgets:
+        c = count_under_budget(None, g * 10**9, 64, 64)
+        assert f"| {g:g} | {c.count_lower:.6e} .. {c.count_upper:.6e} |" in text
+
+
+def test_sampled_specs_fit_their_budget_and_depend_on_seed_and_index_only() -> None:
+    budget = 20e6
+    specs = sample_specs_under_budget(3, 5, 64, 64, 9, budget_flops=budget)
+    assert [s.meta["index"] for s in specs] == [0, 1, 2]
+    for s in specs:
+        flops = arch_cost(s.to_arch(), 64, 64, 9).total_flops
+        assert flops == s.meta["flops"] <= budget
+    again = sample_specs_under_budget(2, 5, 64, 64, 9, budget_flops=budget)
+    assert [s.compact_id() for s in again] == [s.compact_id() for s in specs[:2]]
+    with pytest.raises(ArchtoolsError, match="must be >= 0"):
+        sample_specs_under_budget(1, -1, 64, 64, 9, budget_flops=budget)
 
 
 def test_restricted_space_counts_only_its_own_architectures() -> None:

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 from typer.testing import CliRunner
@@ -122,3 +123,29 @@ def test_bad_convention_exit_2(spec_file: Path) -> None:
 def test_debug_shows_traceback() -> None:
     res = run_cli("flops", "missing.json", env={"ARCHTOOLS_DEBUG": "1"})
     assert res.returncode != 0 and "Traceback" in res.stderr
+
+
+def test_every_command_module_registers_one_way() -> None:
+    """Each cli/commands_*.py defines its commands on a module-level typer ``app`` (no
+    ``register`` function), and every module's commands reach the main app."""
+    import importlib
+
+    import typer
+
+    import archtools.cli as cli_pkg
+
+    names = sorted(p.stem for p in Path(cli_pkg.__file__).parent.glob("commands_*.py"))
+
+    def names_in(group: Any) -> set[str]:
+        subs = getattr(group, "commands", {}).values()
+        return {c.name for c in subs} | {n for c in subs for n in names_in(c)}
+
+    every = names_in(typer.main.get_command(app))
+    for name in names:
+        mod = importlib.import_module(f"archtools.cli.{name}")
+        assert isinstance(mod.app, typer.Typer), name
+        assert not hasattr(mod, "register"), f"{name}: register() is a second way"
+        own = {c.name for c in mod.app.registered_commands} | {
+            g.name for g in mod.app.registered_groups if g.name
+        }
+        assert own <= every, f"{name}: {own - every} not in the main app"

@@ -92,7 +92,3 @@ def study(
         fmt,
     )
 
-
-def register(parent: typer.Typer) -> None:
-    """Attach ``archtools study`` to ``parent``."""
-    parent.add_typer(app)
