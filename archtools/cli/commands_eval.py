@@ -69,6 +69,9 @@ def eval_cmd(
     layout: str = typer.Option("synthetic", "--layout", "-l", help=LAYOUT_HELP),
     n: int | None = typer.Option(None, "--n", "-n", help="Evaluate at most N samples."),
     split: str | None = typer.Option(None, "--split", help=SPLIT_HELP),
+    objects: list[int] | None = typer.Option(
+        None, "--object", help="BOP: evaluate this object id (repeatable; default: all)."
+    ),
     outputs: str | None = typer.Option(None, "--outputs", help=OUTPUTS_HELP),
     decode: str = typer.Option("argmax", "--decode", help="argmax or soft_argmax."),
     pnp: str = typer.Option("epnp", "--pnp", help="PnP solver: epnp or sqpnp."),
@@ -103,7 +106,8 @@ def eval_cmd(
         raise ArchtoolsError(f"must be >= 1, got {batch_size}", where="--batch-size")
     arch = load_spec(spec)
     h, w, k = arch.input.height, arch.input.width, arch.keypoints
-    dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split, limit=n)
+    dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split, limit=n,
+                          obj_ids=objects or None)  # fmt: skip
     if len(dataset) == 0:
         raise ArchtoolsError("no samples to evaluate", where=str(data))
 
@@ -127,7 +131,8 @@ def eval_cmd(
     settings = {
         "spec": str(spec), "compact_id": arch.compact_id(), "weights": info["weights"],
         "random_init_seed": seed if random_init else None, "data": str(data),
-        "layout": layout, "split": split, "input": [h, w], "keypoints": k, "outputs": kind,
+        "layout": layout, "split": split, "objects": objects or None, "input": [h, w],
+        "keypoints": k, "outputs": kind,
         "decode": decode, "pnp": pnp, "ransac": ransac, "threshold": threshold,
         "device": dev,
     }  # fmt: skip

@@ -89,6 +89,7 @@ def open_layout(
     keypoints: int,
     split: str | None = None,
     limit: int | None = None,
+    obj_ids: Sequence[int] | None = None,
 ) -> Sequence[Sample]:
     """The data set of ``layout`` at ``root``, read at ``height x width`` with K keypoints.
 
@@ -100,6 +101,7 @@ def open_layout(
         keypoints: the network's K (checked against the data).
         split: BOP split folder, SPEED+ split JSON name, or the folder's annotation file.
         limit: at most this many samples.
+        obj_ids: BOP only: keep these objects (None = all).
     """
     if layout not in LAYOUTS:
         raise unknown_name("layout", layout, LAYOUTS, where="--layout")
@@ -108,4 +110,9 @@ def open_layout(
     p = Path(root)
     if not p.exists():
         raise ArchtoolsError("data directory not found", where=str(p))
+    if obj_ids is not None:
+        if layout != "bop":
+            raise ArchtoolsError(f"selects BOP objects; the layout is {layout!r}", where="--object")
+        return BopDataset(p, height, width, keypoints=keypoints, split=split, obj_ids=obj_ids,
+                          limit=limit)  # fmt: skip
     return LAYOUTS[layout](p, height, width, keypoints, split, limit)

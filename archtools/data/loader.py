@@ -110,6 +110,14 @@ class Skipped:
     error: str
 
 
+def _own_generator() -> torch.Generator:
+    """A generator of the loader's own. A DataLoader draws its workers' base seed from it,
+    which would otherwise advance the global torch generator (and so change the search's
+    Gumbel samples with the number of workers). Nothing here uses that seed: every random
+    draw is keyed by :func:`~archtools.data.augment.item_rng`."""
+    return torch.Generator().manual_seed(0)
+
+
 def _identity(batch: list[Any]) -> list[Any]:
     return batch
 
@@ -210,7 +218,8 @@ class SplitItems(Dataset):
         scan = _Scan(self, self._shard)
         if num_workers > 0 and len(scan) > 1:
             loader: Any = DataLoader(scan, batch_size=8, num_workers=num_workers,
-                                     collate_fn=_identity, worker_init_fn=_worker_init)  # fmt: skip
+                                     collate_fn=_identity, worker_init_fn=_worker_init,
+                                     generator=_own_generator())  # fmt: skip
             results: Iterator[Any] = (r for batch in loader for r in batch)
         else:
             results = (scan[j] for j in range(len(scan)))
@@ -352,6 +361,7 @@ class StepLoader:
             items, batch_sampler=self.sampler, num_workers=num_workers,  # type: ignore[arg-type]
             collate_fn=collate, pin_memory=pin_memory, worker_init_fn=_worker_init,
             persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,
+            generator=_own_generator(),
         )  # fmt: skip
         self._it: Iterator[Batch] | None = None
         self._next = 0
