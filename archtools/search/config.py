@@ -80,7 +80,7 @@ class RunConfig(BaseModel):
     width: int = Field(64, ge=MIN_SIZE, le=MAX_SIZE, strict=True)
     keypoints: int = Field(9, ge=1, strict=True)
     data: DataConfig = Field(
-        default_factory=DataConfig,
+        default_factory=lambda: DataConfig.model_validate({}),
         description="the data block (archtools.data.options: dir, layout, object, split, "
         "subset, augment, on_error, num_workers, ...); a string: 'synthetic' or a folder",
     )
