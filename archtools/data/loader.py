@@ -358,7 +358,7 @@ class StepLoader:
     ) -> None:
         self.sampler = _StepSampler(order)
         self.loader: DataLoader = DataLoader(
-            items, batch_sampler=self.sampler, num_workers=num_workers,  # type: ignore[arg-type]
+            items, batch_sampler=self.sampler, num_workers=num_workers,
             collate_fn=collate, pin_memory=pin_memory, worker_init_fn=_worker_init,
             persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,
             generator=_own_generator(),

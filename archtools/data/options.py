@@ -87,7 +87,7 @@ class DataConfig(BaseModel):
     pin_memory: bool | None = Field(None, description="none: on with CUDA")
     persistent_workers: bool = True
     cache_mb: int = Field(4096, ge=0, description="uint8 image cache per process, MiB")
-    augment: AugmentConfig = Field(default_factory=AugmentConfig)
+    augment: AugmentConfig = Field(default_factory=lambda: AugmentConfig.model_validate({}))
 
     @model_validator(mode="before")
     @classmethod
