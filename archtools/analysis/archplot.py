@@ -2,8 +2,9 @@
 
 Layers run left to right (stem, the 16 searchable layers grouped by stage, fusion, head); each
 layer's selected blocks are stacked in its column, coloured by their FLOPs (log scale, the
-colour bar in MFLOPs) and widened with them; a circle under each column is the layer's sum;
-curved arrows carry the four fusion taps (the last layers of S1, S2, S4 and S6) into the fusion.
+colour bar in MFLOPs; labels black or white by the box's luminance) and widened with them; a
+circle under each column is the layer's sum; curved arrows carry the four fusion taps (the last
+layers of S1, S2, S4 and S6) into the fusion.
 
 Example:
     >>> from archtools.spec import spec_from_id
@@ -41,11 +42,26 @@ def _flops(f: float) -> str:
     return f"{f / 1e9:.3g}G" if f >= 1e9 else f"{f / 1e6:.3g}M"
 
 
+def text_color(fill: object) -> str:
+    """Black or white, whichever contrasts more with ``fill`` (WCAG relative luminance).
+
+    Example:
+        >>> text_color("#800026"), text_color("#ffffcc"), text_color("white")
+        ('white', 'black', 'black')
+    """
+    from matplotlib.colors import to_rgb
+
+    lin = [c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4 for c in to_rgb(fill)]
+    lum = 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]
+    # contrast (L1 + 0.05) / (L2 + 0.05): white wins below L = sqrt(1.05 * 0.05) - 0.05
+    return "white" if lum < (1.05 * 0.05) ** 0.5 - 0.05 else "black"
+
+
 def _box(
     ax: Axes, x: float, y: float, w: float, h: float, color: object, text: str, fs: float = 6.5
 ) -> None:
     ax.add_patch(Rectangle((x - w / 2, y - h / 2), w, h, fc=color, ec="0.25", lw=0.6))
-    ax.text(x, y, text, ha="center", va="center", fontsize=fs, color="black")
+    ax.text(x, y, text, ha="center", va="center", fontsize=fs, color=text_color(color))
 
 
 def _arrow(
@@ -82,7 +98,7 @@ def plot_arch(spec: ArchSpec, convention: str = DEFAULT_CONVENTION) -> Figure:
     lo, hi = (min(flops), max(flops)) if flops else (1, 10)
     norm = LogNorm(vmin=lo / 1e6, vmax=max(hi, lo * 1.01) / 1e6)
     cmap = colormaps["YlOrRd"]
-    fig = new_figure(17, 2.8 + 0.5 * tallest, left=0.01, right=0.99, bottom=0.01, top=0.92)
+    fig = new_figure(17, 2.8 + 0.5 * tallest, left=0.01, right=0.93, bottom=0.01, top=0.92)
     ax = fig.subplots()
     xs = {i: 1.5 + i * COL for i in range(NUM_LAYERS)}
     base = -0.9  # the row of the layer sums
@@ -133,7 +149,9 @@ def plot_arch(spec: ArchSpec, convention: str = DEFAULT_CONVENTION) -> Figure:
     ax.set_ylim(fy - 1.3, tallest + 1.3)
     ax.set_axis_off()
     sm = ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, fraction=0.015, pad=0.01, label=f"block MFLOPs ({cost.convention})")
+    # its own axes in the right margin, which leaves room for the tick labels and the label
+    cax = fig.add_axes((0.94, 0.12, 0.008, 0.7))
+    fig.colorbar(sm, cax=cax, label=f"block MFLOPs ({cost.convention})")
     ax.set_title(
         f"{spec.name}: {cost.total_flops / 1e9:.4g} GFLOPs, {cost.total_params / 1e6:.3g} M params "
         f"at {h}x{w}, K={k} ({cost.convention})\n{spec.compact_id()}",

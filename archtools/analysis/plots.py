@@ -123,8 +123,10 @@ def plot_gates(
 ) -> Figure:
     """Gate trajectories, one small panel per layer and one for the fusion.
 
-    The threshold is a dashed line; a dot marks each gate's decision step (gates that never
-    crossed the threshold are decided from the start and are not marked).
+    Only the gates the trace holds are drawn and listed in the legend (a restricted search
+    logs a few candidates). The threshold is a dashed line; a dot marks each gate's decision
+    step (gates that never crossed the threshold are decided from the start and are not
+    marked).
     """
     table = gate_table(trace, threshold)
     idx = _draw_index(trace.n_steps, max_points)
@@ -137,7 +139,10 @@ def plot_gates(
         ax = axes[i]
         fusion = i == NUM_LAYERS
         w = trace.fusion if fusion else trace.weights[:, i, :]
-        _lines(ax, x, w[idx], fcolors if fusion else colors, lw=1.2 if fusion else 0.9)
+        held = trace.fusion_held if fusion else trace.held[i]  # a restricted search's gates only
+        pal = fcolors if fusion else colors
+        _lines(ax, x, w[idx][:, held], [pal[j] for j in np.flatnonzero(held)],
+               lw=1.2 if fusion else 0.9)
         rows = table[table["layer"] == i]
         moved = rows[rows["decision_step"] > trace.steps[0]]
         for j, r in zip(moved.index - rows.index[0], moved.itertuples(), strict=True):
@@ -163,10 +168,10 @@ def plot_gates(
         ax.set_xlim(x[0], max(x[-1], x[0] + 1))
         ax.tick_params(labelsize=7)
     legend_ax = axes[NUM_LAYERS + 1]
-    for j, name in enumerate(CANDIDATE_NAMES):
-        legend_ax.plot([], [], color=colors[j], label=name)
-    for j, name in enumerate(FUSION_NAMES):
-        legend_ax.plot([], [], color=fcolors[j], lw=2, label=f"fusion {name}")
+    for j in np.flatnonzero(trace.held.any(axis=0)):  # the candidates the trace holds
+        legend_ax.plot([], [], color=colors[j], label=CANDIDATE_NAMES[j])
+    for j in np.flatnonzero(trace.fusion_held):
+        legend_ax.plot([], [], color=fcolors[j], lw=2, label=f"fusion {FUSION_NAMES[j]}")
     legend_ax.legend(loc="center", ncol=2, fontsize=7, frameon=False)
     for ax in axes[NUM_LAYERS + 1 :]:
         ax.set_axis_off()
@@ -198,7 +203,7 @@ def plot_heatmap(
     )
     ax.set_xlabel("candidate")
     ax.set_ylabel("layer")
-    fig.colorbar(im, ax=ax, label="weight")
+    fig.colorbar(im, ax=[ax, fax], label="weight")  # taken from both: the strip stays aligned
     f = trace.fusion[i][None, :]
     fax.imshow(f, vmin=0, vmax=1, cmap="viridis", aspect="auto")
     fax.add_patch(

@@ -137,13 +137,13 @@ def histogram_png(dist: FlopsDistribution, budgets: Sequence[float], bins: int) 
         y = np.log10(summed)
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     ax.step(x, y, where="post", color="C0")
-    top = float(np.max(y[np.isfinite(y)]))
     for j, b in enumerate(budgets):
-        ax.axvline(b / GFLOP, color="C3", linestyle="--", linewidth=1)
-        label = f" {b / GFLOP:g} G"
+        label = f"budget {b / GFLOP:g} G"
         if j < len(dist.budgets):
             label += f": {dist.budgets[j].count_upper:.2e} ({dist.budgets[j].fraction:.1e})"
-        ax.text(b / GFLOP, top - 6 * j, label, color="C3", va="top", ha="left", fontsize=8)
+        ax.axvline(b / GFLOP, color=f"C{3 + j}", linestyle="--", linewidth=1, label=label)
+    if budgets:  # in a legend under the arch of the curve, never across it
+        ax.legend(loc="lower center", fontsize=8)
     width_m = dist.bin_flops * group / 1e6
     ax.set_xlabel(
         "GFLOPs (fvcore)" if dist.convention == "fvcore" else f"GFLOPs ({dist.convention})"
