@@ -18,7 +18,7 @@ Example:
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -357,3 +357,126 @@ def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -
             st = summary(module, input_data=[inp], verbose=0, mode="train" if training else "eval")
             return int(st.total_mult_adds)
     raise ValueError(f"unknown tool {tool!r}")
+
+
+TOOL_OF: dict[str, str] = {
+    "fvcore": "fvcore",
+    "torch": "torch",
+    "fma2": "torch",
+    "torch-train": "torch-train",
+    "thop": "thop",
+    "ptflops-pytorch": "ptflops-pytorch",
+    "ptflops-pytorch-nofunc": "ptflops-pytorch-nofunc",
+    "ptflops-aten": "ptflops-aten",
+    "deepspeed": "deepspeed",
+    "calflops": "calflops",
+    "torchinfo": "torchinfo",
+    "macs": "deepspeed-macs",
+}
+"""The tool run (:func:`tool_count`) that each dialect reproduces (``torch-train-corrected`` is
+derived from ``torch-train``, not a tool's output)."""
+
+
+def _part_inputs(model: nn.Module, paths: list[str], x: torch.Tensor) -> dict[str, Any]:
+    """The input each part receives in one forward pass of ``model`` (detached copies)."""
+    seen: dict[str, Any] = {}
+    hooks = []
+    for p in paths:
+
+        def pre(mod: nn.Module, args: tuple[Any, ...], p: str = p) -> None:
+            a = args[0]
+            seen[p] = [t.detach().clone() for t in a] if isinstance(a, list) else a.detach().clone()
+
+        hooks.append(model.get_submodule(p).register_forward_pre_hook(pre))
+    model.eval()
+    with torch.no_grad():
+        model(x)
+    for h in hooks:
+        h.remove()
+    return seen
+
+
+def _needs_grad(inp: Any) -> Any:
+    if isinstance(inp, list):
+        return [t.requires_grad_(True) for t in inp]
+    return inp.requires_grad_(True)
+
+
+def verify_dialect(
+    dialect: str,
+    height: int,
+    width: int,
+    keypoints: int = DEFAULT_KEYPOINTS,
+    training: bool = False,
+    layers: Sequence[int] | None = None,
+) -> VerifyReport:
+    """Every candidate on every layer, every fusion, the stem and the head: dialect vs its tool.
+
+    Builds the network holding every candidate and fusion, records the input each part gets,
+    runs the dialect's tool (:data:`TOOL_OF`) on each part with that input (batch 1) and
+    compares with the analytic table of the dialect, as integers (``layers``: only the
+    candidates of these layers). A part's input requires
+    grad in ``torch-train`` except the stem's (the image). calflops cannot profile a module
+    without parameters (an identity ``skip``); those count 0 without a run.
+    """
+    from archtools.nn import build_all_candidates_network
+
+    tool = TOOL_OF[dialect]
+    costs = space_costs(height, width, keypoints, dialect, training)
+    model = build_all_candidates_network(keypoints)
+    parts: list[tuple[str, int]] = [("stem", costs.stem_flops), ("head", costs.head_flops)]
+    for i in range(NUM_LAYERS) if layers is None else layers:
+        for j, name in enumerate(CANDIDATE_NAMES):
+            parts.append((f"layers.{i}.blocks.{name}", int(costs.candidate_flops[i, j])))
+    for k, name in enumerate(FUSION_NAMES):
+        parts.append((f"fusion.options.{name}", int(costs.fusion_flops[k])))
+    inputs = _part_inputs(model, [p for p, _ in parts], torch.zeros(1, 3, height, width))
+    rep = VerifyReport(height, width, dialect + (" (training)" if training else ""), tool)
+    for path, analytic in parts:
+        mod = model.get_submodule(path)
+        inp = inputs[path]
+        if tool == "torch-train" and path != "stem":
+            inp = _needs_grad(inp)
+        if tool == "calflops" and not any(True for _ in mod.parameters()):
+            measured = 0
+        else:
+            measured = tool_count(tool, mod, inp, training)
+        rep.checks.append(Check(path, "flops", analytic, measured))
+    return rep
+
+
+def verify_dialect_arch(
+    dialect: str,
+    arch: Arch,
+    height: int,
+    width: int,
+    keypoints: int = DEFAULT_KEYPOINTS,
+    training: bool = False,
+) -> Check:
+    """The whole network of one architecture: the dialect's total against its tool's."""
+    from archtools.nn import build_network
+
+    model = build_network(arch, keypoints=keypoints)
+    cost = arch_cost(arch, height, width, keypoints, dialect, training)
+    measured = tool_count(TOOL_OF[dialect], model, torch.zeros(1, 3, height, width), training)
+    return Check(f"{arch.compact_id()} at {height}x{width}", "flops", cost.total_flops, measured)
+
+
+PROOF_LAYERS = (0, 1, 3, 12)
+"""Layers whose every candidate the dialect proofs run by default: stride 1 without identity,
+stride 2, identity residual, stride 1 with a channel change at the coarsest resolution."""
+
+PROOF_EVAL_SIZES = ((64, 64), (32, 32))
+"""Input sizes of the eval-mode proofs (32 is the macro table's minimum)."""
+
+PROOF_TRAIN_SIZES = ((64, 64), (40, 48))
+"""Input sizes of the training-mode proofs (batch norm in training needs > 1 value per
+channel, which 32x32 does not leave at the coarsest stage)."""
+
+
+def proof_archs(seed: int = 7) -> list[Arch]:
+    """One sampled architecture per fusion (one sample's layers with each fusion in turn)."""
+    from archtools.space import SearchSpace
+
+    archs = SearchSpace.full().sample(len(FUSION_NAMES), rng=seed)
+    return [Arch(a.masks, k) for k, a in enumerate(archs)]
