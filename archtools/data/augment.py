@@ -18,7 +18,9 @@ images. Families, each switched by :class:`~archtools.data.options.AugmentConfig
 
 Implemented with OpenCV and numpy rather than a library: one matrix serves image and keypoints
 exactly (pixel centres at integers for both, as in :mod:`archtools.geometry`), and the
-generator is keyed per item, with no global random state to seed or restore.
+generator is keyed per item (the noise comes from OpenCV's generator of the calling thread,
+seeded from it just before), with no state to keep between items. Brightness, contrast,
+saturation and hue are one 3 x 4 colour map (all four are linear in the colour).
 
 Example:
     >>> import numpy as np
@@ -82,41 +84,64 @@ def _hue_matrix(degrees: float) -> np.ndarray:
     return m.astype(np.float32)
 
 
+def colour_map(mean: float, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """Brightness, contrast (about the image ``mean``), saturation and hue as one ``(3, 4)``
+    affine map of RGB values in [0, 1] (all four are linear in the colour)."""
+    b = rng.uniform(-cfg.brightness, cfg.brightness)
+    c = 1.0 + rng.uniform(-cfg.contrast, cfg.contrast)
+    s = 1.0 + rng.uniform(-cfg.saturation, cfg.saturation)
+    hue = rng.uniform(-cfg.hue, cfg.hue)
+    grey = np.ones((3, 1)) @ _LUMA[None, :].astype(np.float64)
+    sat = grey + s * (np.eye(3) - grey)
+    lin = _hue_matrix(hue).astype(np.float64) @ sat
+    # x -> lin @ (c * (x + b) + (1 - c) * (mean + b))
+    offset = lin @ np.full(3, c * b + (1.0 - c) * (mean + b))
+    return np.hstack([lin * c, offset[:, None]]).astype(np.float32)
+
+
 def photometric(x: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
     """Brightness, contrast, saturation, hue, noise and blur of ``(H, W, 3)`` float32 in [0, 1]."""
-    x = x + rng.uniform(-cfg.brightness, cfg.brightness)
-    x = (x - x.mean()) * (1.0 + rng.uniform(-cfg.contrast, cfg.contrast)) + x.mean()
-    grey = (x @ _LUMA)[..., None]
-    x = grey + (x - grey) * (1.0 + rng.uniform(-cfg.saturation, cfg.saturation))
-    hue = rng.uniform(-cfg.hue, cfg.hue)
-    if hue:
-        x = x @ _hue_matrix(hue).T
+    x = cv2.transform(x, colour_map(float(x.mean()), cfg, rng))
     sigma = rng.uniform(0.0, cfg.noise)
-    noise = rng.standard_normal(x.shape, dtype=np.float32)
-    x = x + sigma * noise
+    seed = int(rng.integers(2**31))
+    if sigma > 0:  # OpenCV's generator (8x numpy's speed here), seeded from the item's
+        cv2.setRNGSeed(seed)
+        noise = np.empty_like(x)
+        cv2.randn(noise, 0.0, sigma)
+        x += noise
     blur = rng.uniform(0.1, max(cfg.blur, 0.1))
     if cfg.blur > 0 and rng.random() < cfg.blur_p:
         x = cv2.GaussianBlur(x, (0, 0), sigmaX=blur)
     return x
 
 
-def domain_gap(x: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
-    """Style-like colour transform, sun-flare glare and random erasing (see the module doc)."""
+def style(image: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """The style-like colour transform of a uint8 image (per-channel gamma, colour mixing)."""
+    if not rng.random() < cfg.style_p:
+        return image
+    gamma = rng.uniform(0.7, 1.4, 3)
+    mix = np.eye(3) + rng.uniform(-0.2, 0.2, (3, 3))
+    mix /= mix.sum(axis=1, keepdims=True)
+    ramp = np.arange(256, dtype=np.float64) / 255.0
+    lut = np.stack([255.0 * ramp**g for g in gamma], axis=-1)  # (256, 3)
+    out = cv2.LUT(image, np.clip(lut + 0.5, 0, 255).astype(np.uint8)[:, None, :])
+    return cv2.transform(out, mix.astype(np.float32))
+
+
+def glare_and_erasing(x: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """A sun-flare-like glare and random erasing of ``(H, W, 3)`` float32 (see the module doc)."""
     h, w = x.shape[:2]
-    if rng.random() < cfg.style_p:
-        gamma = rng.uniform(0.7, 1.4, 3).astype(np.float32)
-        mix = (np.eye(3) + rng.uniform(-0.2, 0.2, (3, 3))).astype(np.float32)
-        mix /= mix.sum(axis=1, keepdims=True)
-        x = np.clip(x, 0.0, 1.0) ** gamma @ mix.T
     if rng.random() < cfg.flare_p:
         cx, cy = rng.uniform(0, w), rng.uniform(0, h)
         radius = rng.uniform(0.05, 0.3) * min(h, w)
         strength = rng.uniform(0.4, 1.0)
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        f = max(1, min(h, w) // 64)  # smooth: drawn at 1/f of the size, resized up
+        yy, xx = np.mgrid[0:h:f, 0:w:f].astype(np.float32)
         d2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (radius * radius)
         glare = np.exp(-0.5 * d2) + 0.25 * np.exp(-0.05 * d2)  # a core and a wide halo
+        glare = cv2.resize(glare, (w, h), interpolation=cv2.INTER_LINEAR)
         colour = np.array([1.0, 0.95, 0.8], np.float32)
-        x = x + strength * glare[..., None].astype(np.float32) * colour
+        x = x + strength * glare[..., None] * colour
     if rng.random() < cfg.erase_p:
         for _ in range(int(rng.integers(1, 4))):
             area = rng.uniform(0.02, 0.12) * h * w
@@ -163,11 +188,13 @@ def augment(
         was_inside = inside_image(kp, h, w)
         kp = apply_matrix(m, kp)
         vis = inside_image(kp, h, w) & (vis | ~was_inside)
+    if gap:
+        out = style(out, cfg, rng)
     if cfg.photometric or gap:
         x = out.astype(np.float32) * (1.0 / 255.0)
         if cfg.photometric:
             x = photometric(x, cfg, rng)
         if gap:
-            x = domain_gap(x, cfg, rng)
+            x = glare_and_erasing(x, cfg, rng)
         out = np.clip(x * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return np.ascontiguousarray(out), kp, vis
