@@ -47,11 +47,12 @@ def test_amp_modes_resolve_and_refuse() -> None:
     assert y.dtype == torch.bfloat16
 
 
-@pytest.mark.parametrize("impl", ["naive", "fast"])
+@pytest.mark.parametrize("impl", ["naive", "fused"])
 def test_search_under_bf16_autocast_on_the_cpu(tmp_path: Path, impl: str) -> None:
     cfg = build_search_config({**TINY, "steps": 3, "amp": "bf16", "impl": impl})
     result = run_search(cfg, tmp_path / "run")
     assert result.summary["amp"] == "bf16" and result.summary["status"] == "complete"
+    assert result.summary["impl"]["impl"] == impl  # what ran is recorded
     scalars = pd.read_csv(tmp_path / "run" / "scalars.csv")
     cols = ["loss_train", "loss_total", "grad_norm_weights", "grad_norm_arch"]
     assert scalars[cols].notna().all().all() and (scalars[cols].abs() < float("inf")).all().all()
@@ -167,3 +168,34 @@ def test_training_shares_the_loop_hooks_and_nan_stop(tmp_path: Path) -> None:
     assert result.summary["status"] == "complete" and _steps(out / "scalars.csv") == [1, 2, 3, 4, 5]
     again = train_network(spec, cfg, out, resume=True)
     assert again.note is not None and "already complete" in again.note
+
+
+def test_the_architecture_step_computes_only_the_alphas_gradients(tmp_path: Path) -> None:
+    search = Search(build_search_config({**TINY, "steps": 1}), tmp_path / "run")
+    search.lock.release()
+    search._arch_step(1, 0.5)
+    assert all(p.grad is None for p in search.supernet.weight_parameters())
+    assert all(p.grad is not None for p in search.supernet.arch_parameters())
+
+
+def test_trace_rows_are_copied_once_per_log_interval(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    seen: dict[int, int] = {}
+
+    def rows(s: int) -> None:
+        path = run / "scalars.csv"
+        seen[s] = len(path.read_text().splitlines()) - 1 if path.is_file() else 0
+
+    cfg = build_search_config({**TINY, "steps": 7, "log_every": 3, "checkpoint_every": 100})
+    run_search(cfg, run, hooks=Hooks(after_step=rows))
+    # the trace reaches the disk at steps 3 and 6 (log_every) and 7 (the end) only
+    assert seen == {1: 0, 2: 0, 3: 3, 4: 3, 5: 3, 6: 6, 7: 7}
+
+
+def test_cuda_settings_are_left_alone_off_cuda() -> None:
+    from archtools.search.loop import apply_cuda_settings
+
+    before = (torch.backends.cudnn.benchmark, torch.get_float32_matmul_precision())
+    cfg = build_search_config({"cudnn_benchmark": not before[0], "matmul_precision": "medium"})
+    apply_cuda_settings(cfg, torch.device("cpu"))
+    assert (torch.backends.cudnn.benchmark, torch.get_float32_matmul_precision()) == before

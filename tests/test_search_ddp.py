@@ -52,8 +52,9 @@ def test_two_processes_search_in_sync_and_rank0_writes(tmp_path: Path) -> None:
         assert list(counts.index) == list(range(1, STEPS + 1)) and (counts == per_step).all()
     assert res.stdout.count('"format": "archtools.run/1"') == 1
     assert sorted(p.name for p in run.iterdir()) == sorted(
-        ["checkpoints", "config.yaml", "final_spec.json", "gates.csv", "run.json", "scalars.csv"]
-    )
+        [".lock", "checkpoints", "config.yaml", "final_spec.json", "gates.csv", "run.json",
+         "scalars.csv"]
+    )  # fmt: skip
     assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.pt"]
     assert load_checkpoint(last_checkpoint_path(run))["step"] == STEPS
 
@@ -80,3 +81,40 @@ def test_alpha_check_fails_loudly_when_ranks_differ(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-3000:]
     for rank in (0, 1):
         assert f"rank {rank}: same=0.0 failure=alphas differ across the 2 ranks" in res.stdout
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_srun_tasks_without_torchrun_form_one_run(tmp_path: Path) -> None:
+    """Two tasks as ``srun --ntasks 2`` starts them (Slurm variables only, no torchrun)."""
+    run = tmp_path / "run"
+    sets = [x for k, v in SETTINGS.items() for x in ("--set", f"{k}={json.dumps(v)}")]
+    cmd = [sys.executable, "-m", "archtools", "search", "--out", str(run), "--resolution",
+           "32x32", "--steps", str(STEPS), "--batch-size", "2", "--no-progress", *sets]  # fmt: skip
+    base = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    port = str(_free_port())
+    slurm = {"OMP_NUM_THREADS": "1", "SLURM_NTASKS": "2", "MASTER_ADDR": "127.0.0.1",
+             "MASTER_PORT": port}  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=tmp_path,
+            env={**base, **slurm, "SLURM_PROCID": str(r), "SLURM_LOCALID": str(r)},
+        )
+        for r in range(2)
+    ]
+    outs = [p.communicate(timeout=240) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in outs]
+    summary = json.loads((run / "run.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps_per_epoch"] == 8 // (2 * 2)
+    counts = pd.read_csv(run / "scalars.csv").groupby("step").size()
+    assert list(counts.index) == list(range(1, STEPS + 1)) and (counts == 1).all()

@@ -227,7 +227,7 @@ class RunLoop:
         """``module`` on the run's device (channels-last on CUDA when the config says so)."""
         module = module.to(self.rt.device)
         if self.rt.device.type == "cuda" and self.cfg.channels_last:
-            module = module.to(memory_format=torch.channels_last)
+            module = module.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         return module
 
     def inputs(self, step: int, phase: str, x: Tensor) -> Tensor:

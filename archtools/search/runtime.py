@@ -2,9 +2,10 @@
 
 A run launched by ``torchrun`` (``RANK`` and ``WORLD_SIZE`` in the environment, world size > 1)
 joins a process group: ``gloo`` on CPU, ``nccl`` on CUDA (one GPU per process,
-``cuda:LOCAL_RANK``). Under Slurm's ``srun`` without ``torchrun`` (``SLURM_PROCID`` set,
-``RANK`` not) the Slurm task variables are mapped (:func:`slurm_environment`): ``SLURM_PROCID``
--> ``RANK``, ``SLURM_NTASKS`` -> ``WORLD_SIZE``, ``SLURM_LOCALID`` -> ``LOCAL_RANK``, with
+``cuda:LOCAL_RANK``, modulo the GPUs the process sees). Under Slurm's ``srun`` without
+``torchrun`` (``SLURM_PROCID`` set, ``RANK`` not) the Slurm task variables are mapped
+(:func:`slurm_environment`): ``SLURM_PROCID`` -> ``RANK``, ``SLURM_NTASKS`` ->
+``WORLD_SIZE``, ``SLURM_LOCALID`` -> ``LOCAL_RANK``, with
 ``MASTER_ADDR`` taken from the environment or the first host of ``SLURM_JOB_NODELIST`` and
 ``MASTER_PORT`` from the environment or the job id; what cannot be mapped is refused with the
 ``srun ... torchrun ...`` line to use instead. Rank 0 alone writes files; every rank takes part
@@ -170,8 +171,9 @@ class Runtime:
         world = _env_int(os.environ, "WORLD_SIZE", 1) if "RANK" in os.environ else 1
         rank = _env_int(os.environ, "RANK", 0) if world > 1 else 0
         dev = torch.device("cpu")
-        if use_cuda:
-            dev = torch.device("cuda", _env_int(os.environ, "LOCAL_RANK", 0) if world > 1 else 0)
+        if use_cuda:  # a task bound to one GPU (srun --gpus-per-task 1) sees it as cuda:0
+            local = _env_int(os.environ, "LOCAL_RANK", 0) if world > 1 else 0
+            dev = torch.device("cuda", local % max(1, torch.cuda.device_count()))
             torch.cuda.set_device(dev)
         mode = _amp_mode(amp, dev)
         joined = False

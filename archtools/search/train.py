@@ -128,7 +128,8 @@ class Training(RunLoop):
         hooks: Hooks | None = None,
     ) -> None:
         super().__init__(cfg, out, rt, hooks)
-        self.spec, self.cfg, self.out = spec, cfg, Path(out)
+        self.cfg: TrainConfig = cfg
+        self.spec, self.out = spec, Path(out)
         self.start(resume, restart)
         try:
             self.train, self.val = config_splits(cfg)
