@@ -16,6 +16,8 @@ Example:
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.cm import ScalarMappable
@@ -42,7 +44,7 @@ def _flops(f: float) -> str:
     return f"{f / 1e9:.3g}G" if f >= 1e9 else f"{f / 1e6:.3g}M"
 
 
-def text_color(fill: object) -> str:
+def text_color(fill: Any) -> str:
     """Black or white, whichever contrasts more with ``fill`` (WCAG relative luminance).
 
     Example:
