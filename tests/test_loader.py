@@ -168,3 +168,22 @@ def test_bop_objects_filter_and_hold_out(bop: Path) -> None:
         open_splits(DataConfig(dir=str(bop), layout="bop", object=2), **kw)  # type: ignore[arg-type]
     s = sp.train[0]
     assert s.crop is not None and s.image.shape == (H, W, 3) and np.isfinite(s.keypoints_2d).all()
+
+
+def test_run_json_data_entry_counts_the_skipped_items(tmp_path: Path) -> None:
+    from archtools.search.data import data_summary
+    from archtools.search.runtime import Runtime
+
+    root = export_bop(SyntheticDataset(8, H, W, seed=1), tmp_path / "bop")
+    img = _corrupt_one(root)
+    train, val = _splits(root, on_error="skip")
+    rt = Runtime.create("cpu", "off")
+    try:
+        entry = data_summary(rt, train, val)
+    finally:
+        rt.close()
+    assert entry["skipped"] == 1
+    (rank,) = entry["ranks"]
+    bad = [s for k in ("train", "val") for s in rank[k]["skipped"]]
+    assert img.name in bad[0]["source"] and "cannot decode" in bad[0]["error"]
+    assert "hold-out" in rank["val"]["from"] and rank["train"]["from"].startswith("bop ")

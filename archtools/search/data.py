@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 from torch import Tensor
@@ -110,6 +110,7 @@ class CachedSplit:
             (0: made on demand in this process).
         pin_memory: pin batches (copies to CUDA then overlap with compute).
         persistent_workers: keep the workers alive between restarts.
+        origin: where the split comes from (for :meth:`report`).
     """
 
     def __init__(
@@ -118,8 +119,9 @@ class CachedSplit:
         num_workers: int = 0,
         pin_memory: bool = False,
         persistent_workers: bool = True,
+        origin: str = "",
     ) -> None:
-        self.items = items
+        self.items, self.origin = items, origin
         self.num_workers, self.pin_memory = num_workers, pin_memory
         self.persistent_workers = persistent_workers
         self._loader: StepLoader | None = None
@@ -133,8 +135,8 @@ class CachedSplit:
         return x[0], y[0], {"index": i, "weights": w[0]}
 
     def report(self) -> dict[str, Any]:
-        """What the data check found (sizes, cache, skipped items) for ``run.json``."""
-        return self.items.report()
+        """What the data check found (origin, sizes, cache, skipped items) for ``run.json``."""
+        return {"from": self.origin, **self.items.report()}
 
     def batch(self, idx: Sequence[int], device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
         """(images (B, 3, H, W), heatmaps (B, K, h, w), keypoint weights (B, K)) on ``device``.
@@ -188,7 +190,10 @@ def config_splits(cfg: RunConfig) -> tuple[CachedSplit, CachedSplit]:
     pin = cuda if opts.pin_memory is None else opts.pin_memory
     total = len(sp.train) + len(sp.val)
     out = []
-    for seq, aug in ((sp.train, opts.augment_on()), (sp.val, False)):
+    origins = (f"{opts.layout} {opts.dir or '(in memory)'} split {opts.split or '(default)'}",
+               sp.val_from)  # fmt: skip
+    for seq, aug, origin in zip((sp.train, sp.val), (opts.augment_on(), False), origins,
+                                strict=True):  # fmt: skip
         items = SplitItems(
             seq, height=cfg.height, width=cfg.width, keypoints=cfg.keypoints,
             sigma=cfg.heatmap_sigma, augment=opts.augment if aug else None,
@@ -197,5 +202,21 @@ def config_splits(cfg: RunConfig) -> tuple[CachedSplit, CachedSplit]:
             cache_bytes=opts.cache_mb * 2**20 * len(seq) // max(1, total),
             num_workers=opts.num_workers,
         )  # fmt: skip
-        out.append(CachedSplit(items, opts.num_workers, pin, opts.persistent_workers))
+        out.append(CachedSplit(items, opts.num_workers, pin, opts.persistent_workers, origin))
     return out[0], out[1]
+
+
+class _Gathers(Protocol):
+    def gather_objects(self, obj: object) -> list[object]: ...
+
+
+def data_summary(rt: _Gathers, train: CachedSplit, val: CachedSplit) -> dict[str, Any]:
+    """``run.json``'s ``data`` entry: every rank's check of its shards and the skipped total.
+
+    A collective (every rank calls it, e.g. right after :func:`config_splits`): the items
+    skipped under ``on_error: skip`` are each rank's own.
+    """
+    mine = {"train": train.report(), "val": val.report()}
+    ranks: list[Any] = rt.gather_objects(mine)
+    skipped = sum(len(r[k]["skipped"]) for r in ranks for k in ("train", "val"))
+    return {"skipped": skipped, "ranks": ranks}
