@@ -14,6 +14,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -41,6 +42,28 @@ def cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedPr
         timeout=TIMEOUT,
         env={**{k: v for k, v in os.environ.items() if k != "ARCHTOOLS_DEBUG"}, **(env or {})},
     )
+
+
+@pytest.fixture
+def cli_here(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> Any:
+    """The CLI's ``main()`` in this process (its error mapping, no interpreter start-up)."""
+    from archtools.cli.main import main
+
+    monkeypatch.delenv("ARCHTOOLS_DEBUG", raising=False)
+
+    def run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+        for k, v in (env or {}).items():
+            monkeypatch.setenv(k, v)
+        capsys.readouterr()
+        try:
+            main(list(args))
+            code = 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 1
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(list(args), code, out, err)
+
+    return run
 
 
 def one_error_line(res: subprocess.CompletedProcess[str], code: int, *parts: str) -> str:
@@ -83,8 +106,9 @@ def good_spec(tmp_path: Path) -> Path:
 def tmpfs(d: Path, options: str) -> Iterator[Path]:
     """A real tmpfs mounted at ``d`` (root only; skipped where mount is not allowed)."""
     d.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(d)],
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(d)], capture_output=True, text=True
+    )
     if res.returncode:
         pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()}")
     try:
@@ -96,45 +120,49 @@ def tmpfs(d: Path, options: str) -> Iterator[Path]:
 # finding 1: output targets
 
 
-def test_device_node_target_is_refused_and_left_alone(devfull: Path, tmp_path: Path) -> None:
+def test_device_node_target_is_refused_and_left_alone(
+    devfull: Path, tmp_path: Path, cli_here: Any
+) -> None:
     run = synth_run(tmp_path / "run", steps=20, height=64, width=64)
-    for args in (["spec", "from-id", CID, "-o", str(devfull)],
-                 ["discretize", str(run), "-o", str(devfull)]):
-        one_error_line(cli(*args), 2, str(devfull), "character device", "refusing")
+    for args in (
+        ["spec", "from-id", CID, "-o", str(devfull)],
+        ["discretize", str(run), "-o", str(devfull)],
+    ):
+        one_error_line(cli_here(*args), 2, str(devfull), "character device", "refusing")
         assert stat.S_ISCHR(os.lstat(devfull).st_mode)
         assert os.major(os.lstat(devfull).st_rdev) == 1
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
 
 
-def test_fifo_and_directory_targets_are_refused(fifo: Path, tmp_path: Path) -> None:
-    one_error_line(cli("spec", "schema", "-o", str(fifo)), 2, str(fifo), "FIFO")
+def test_fifo_and_directory_targets_are_refused(fifo: Path, tmp_path: Path, cli_here: Any) -> None:
+    one_error_line(cli_here("spec", "schema", "-o", str(fifo)), 2, str(fifo), "FIFO")
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
-    one_error_line(cli("spec", "from-id", CID, "-o", str(tmp_path)), 2, "a directory")
+    one_error_line(cli_here("spec", "from-id", CID, "-o", str(tmp_path)), 2, "a directory")
 
 
-def test_symlink_target_is_followed_never_replaced(tmp_path: Path) -> None:
+def test_symlink_target_is_followed_never_replaced(tmp_path: Path, cli_here: Any) -> None:
     real = tmp_path / "real.json"
     real.write_text("old\n")
     link = tmp_path / "link.json"
     link.symlink_to(real)
-    res = cli("spec", "from-id", CID, "-o", str(link))
+    res = cli_here("spec", "from-id", CID, "-o", str(link))
     assert res.returncode == 0, res.stderr
     assert link.is_symlink() and os.readlink(link) == str(real)
     assert load_spec(real).compact_id() == CID
     # a link to a new file in an existing directory creates that file, the link stays
     dangling = tmp_path / "dangling.json"
     dangling.symlink_to(tmp_path / "new.json")
-    assert cli("spec", "from-id", CID, "-o", str(dangling)).returncode == 0
+    assert cli_here("spec", "from-id", CID, "-o", str(dangling)).returncode == 0
     assert dangling.is_symlink() and load_spec(tmp_path / "new.json").compact_id() == CID
     # a link to a device is refused like the device
     to_dir = tmp_path / "to_dir"
     to_dir.symlink_to(tmp_path)
-    one_error_line(cli("spec", "from-id", CID, "-o", str(to_dir)), 2, "a directory")
+    one_error_line(cli_here("spec", "from-id", CID, "-o", str(to_dir)), 2, "a directory")
     assert to_dir.is_symlink()
 
 
-def test_dash_writes_to_stdout(tmp_path: Path) -> None:
-    res = cli("spec", "from-id", CID, "-o", "-")
+def test_dash_writes_to_stdout(tmp_path: Path, cli_here: Any) -> None:
+    res = cli_here("spec", "from-id", CID, "-o", "-")
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["fusion"] == "se"
     assert not (Path.cwd() / "-").exists()
@@ -196,18 +224,19 @@ def test_fifo_config_and_trace_are_refused_at_once(fifo: Path, tmp_path: Path) -
         "    except ArchtoolsError as e:\n"
         "        print(e)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=TIMEOUT)
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT
+    )
     lines = res.stdout.splitlines()
     assert len(lines) == 3, res.stderr
     assert all("FIFO" in x for x in lines), lines
     assert lines[0].startswith(str(fifo)) and lines[2].startswith(str(run / "config.json"))
 
 
-def test_size_cap_is_configurable(good_spec: Path) -> None:
+def test_size_cap_is_configurable(good_spec: Path, cli_here: Any) -> None:
     size = good_spec.stat().st_size
-    assert cli("validate", str(good_spec)).returncode == 0
-    res = cli("validate", str(good_spec), env={"ARCHTOOLS_MAX_SPEC_BYTES": str(size - 1)})
+    assert cli_here("validate", str(good_spec)).returncode == 0
+    res = cli_here("validate", str(good_spec), env={"ARCHTOOLS_MAX_SPEC_BYTES": str(size - 1)})
     assert res.returncode == 2
     assert f"{good_spec}: cannot read spec: larger than {size - 1:,} bytes" in res.stderr
     assert "ARCHTOOLS_MAX_SPEC_BYTES" in res.stderr
@@ -215,7 +244,9 @@ def test_size_cap_is_configurable(good_spec: Path) -> None:
         read_text_file(good_spec, "spec", limit=10)
 
 
-def test_deep_nesting_and_huge_integers_name_the_file(good_spec: Path, tmp_path: Path) -> None:
+def test_deep_nesting_and_huge_integers_name_the_file(
+    good_spec: Path, tmp_path: Path, cli_here: Any
+) -> None:
     deep = tmp_path / "deep.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
     digits = tmp_path / "digits.json"
@@ -231,7 +262,9 @@ def test_deep_nesting_and_huge_integers_name_the_file(good_spec: Path, tmp_path:
     d = json.loads(good_spec.read_text())
     d["meta"] = json.loads("[" * (MAX_JSON_DEPTH + 5) + "]" * (MAX_JSON_DEPTH + 5))
     meta_deep.write_text(json.dumps(d))
-    res = cli("validate", str(good_spec), str(deep), str(digits), str(meta_deep), str(good_spec))
+    res = cli_here(
+        "validate", str(good_spec), str(deep), str(digits), str(meta_deep), str(good_spec)
+    )
     assert res.returncode == 2
     # every file has its own line, the good ones too
     assert res.stdout.splitlines() == [f"ok {good_spec} ({load_spec(good_spec).compact_id()})"] * 2
@@ -258,20 +291,20 @@ def test_regular_file_check_names_the_kind(devfull: Path) -> None:
 # finding 7: clean errors, warnings and pipes
 
 
-def test_report_onto_an_existing_file(tmp_path: Path, good_spec: Path) -> None:
+def test_report_onto_an_existing_file(tmp_path: Path, good_spec: Path, cli_here: Any) -> None:
     f = tmp_path / "existing_file"
     f.write_text("keep\n")
-    one_error_line(cli("report", str(good_spec), "-o", str(f)), 2, str(f), "not a directory")
+    one_error_line(cli_here("report", str(good_spec), "-o", str(f)), 2, str(f), "not a directory")
     assert f.read_text() == "keep\n"
 
 
-def test_no_space_left_names_the_target(tmp_path: Path) -> None:
+def test_no_space_left_names_the_target(tmp_path: Path, cli_here: Any) -> None:
     with tmpfs(tmp_path / "small", "size=64k") as d:
         filler = d / "filler"
         with contextlib.suppress(OSError), filler.open("wb") as fh:
             fh.write(b"\0" * (1 << 20))  # fills the 64 KiB file system
         target = d / "spec.json"
-        line = one_error_line(cli("spec", "from-id", CID, "-o", str(target)), 1, str(target))
+        line = one_error_line(cli_here("spec", "from-id", CID, "-o", str(target)), 1, str(target))
         assert "No space left on device" in line and ".tmp" not in line
         assert sorted(p.name for p in d.iterdir()) == ["filler"]  # no temporary file left
         # in the library: an ArchtoolsFailure naming the target
@@ -285,10 +318,10 @@ def good_spec_path(d: Path) -> Path:
     return p
 
 
-def test_read_only_target_names_the_target(tmp_path: Path) -> None:
+def test_read_only_target_names_the_target(tmp_path: Path, cli_here: Any) -> None:
     with tmpfs(tmp_path / "ro", "ro,size=64k") as d:
         target = d / "spec.json"
-        line = one_error_line(cli("spec", "from-id", CID, "-o", str(target)), 2, str(target))
+        line = one_error_line(cli_here("spec", "from-id", CID, "-o", str(target)), 2, str(target))
         assert "Read-only file system" in line and ".tmp" not in line
 
 
@@ -332,6 +365,6 @@ def test_warnings_are_one_clean_line(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("fusion", ["03", "+3", " 3", "\u0663", "\uff13", "3.0"])
-def test_compact_id_fusion_is_canonical_ascii(fusion: str) -> None:
+def test_compact_id_fusion_is_canonical_ascii(fusion: str, cli_here: Any) -> None:
     masks = CID.split(":")[2]
-    one_error_line(cli("spec", "from-id", f"fpgnas-v1:{fusion}:{masks}"), 2, "bad fusion")
+    one_error_line(cli_here("spec", "from-id", f"fpgnas-v1:{fusion}:{masks}"), 2, "bad fusion")
