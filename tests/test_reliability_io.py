@@ -211,6 +211,9 @@ def test_fifo_config_and_trace_are_refused_at_once(fifo: Path, tmp_path: Path) -
     # each in a subprocess with a timeout: a blocking open would hang the test process
     run = synth_run(tmp_path / "run", steps=10, height=64, width=64, config=False)
     os.mkfifo(run / "config.json")
+    fifo_run = tmp_path / "fifo_run"
+    fifo_run.mkdir()
+    os.mkfifo(fifo_run / "gates.csv")
     code = (
         "import sys\n"
         "from archtools.errors import ArchtoolsError\n"
@@ -218,7 +221,8 @@ def test_fifo_config_and_trace_are_refused_at_once(fifo: Path, tmp_path: Path) -
         "from archtools.analysis.trace import read_trace\n"
         "from archtools.analysis.tracefile import read_gates\n"
         f"for f in (lambda: load_config_file({str(fifo)!r}), lambda: read_gates({str(fifo)!r}),"
-        f" lambda: read_trace({str(run)!r})):\n"
+        f" lambda: read_trace({str(run)!r}), lambda: read_trace({str(fifo_run)!r}),"
+        f" lambda: read_trace({str(fifo_run / 'gates.csv')!r})):\n"
         "    try:\n"
         "        f()\n"
         "    except ArchtoolsError as e:\n"
@@ -228,9 +232,10 @@ def test_fifo_config_and_trace_are_refused_at_once(fifo: Path, tmp_path: Path) -
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT
     )
     lines = res.stdout.splitlines()
-    assert len(lines) == 3, res.stderr
+    assert len(lines) == 5, res.stderr
     assert all("FIFO" in x for x in lines), lines
     assert lines[0].startswith(str(fifo)) and lines[2].startswith(str(run / "config.json"))
+    assert lines[3].startswith(str(fifo_run / "gates.csv")) and lines[4] == lines[3]
 
 
 def test_size_cap_is_configurable(good_spec: Path, cli_here: Any) -> None:

@@ -365,7 +365,7 @@ def read_trace(
         ArchtoolsError: no gates file, missing columns, or nothing readable.
     """
     p = Path(path)
-    if p.is_file():
+    if p.exists() and not p.is_dir():  # a file (read_gates refuses a FIFO or a device)
         gates_path, run_dir = p, p.parent
     elif p.is_dir():
         run_dir = p

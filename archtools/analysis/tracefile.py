@@ -583,6 +583,6 @@ def find_file(run_dir: Path, stem: str) -> Path | None:
     """``stem.parquet`` or ``stem.csv`` in ``run_dir`` (Parquet preferred when both exist)."""
     for ext in (".parquet", ".csv"):
         p = run_dir / f"{stem}{ext}"
-        if p.is_file():
+        if p.exists():  # not only regular files: the readers refuse the others by name
             return p
     return None
