@@ -2,21 +2,23 @@
 
 **Why the hinge is measured in budgets by default.** The architecture step's gradient on a
 candidate's weight ``w_li`` is ``dL_task/dw_li + lambda * F_li / U`` while the budget is
-exceeded, with ``U`` 1 GFLOPs (``flops_unit: gflops``, the paper) or the budget
-(``flops_unit: budget``, the default). AdamW moves each alpha by about its learning rate in
-the direction of that sum's sign, so the budget binds when ``lambda * F_li / U`` outweighs the
-task gradient (of order 0.01-0.1 on the heatmap KL here). A candidate's FLOPs scale with the
-input area: at 512 x 512 they are about 64 times those at 64 x 64 (:func:`hinge_scale` reads
-them off the analytic tables). In GFLOPs with the paper's lambda 0.1 -> 1 the penalty per unit
-weight at lambda 1 is ``F_li / 1e9``: median 0.04 (up to 1.2) at 512 x 512, where the paper
-ran, but 64 times less at 64 x 64 (median 7e-4, up to 0.018), below the task gradient: there
-the paper's hinge does not bind. In budgets, ``F_li / B`` does not change with the resolution
-when the budget is the same share of the supernet, so one lambda (10 -> 100) gives a penalty
-per unit weight of median 0.4-1.4 at lambda 100 (README's 0.05 GFLOPs at 64 x 64; the paper's
-10 and 5 GFLOPs at 512 x 512), above the task gradient: the budget binds at 64 x 64 as at
-512 x 512, as far as the architecture learning rate lets the alphas move (AdamW moves each by
-at most about its learning rate per step, whatever the gradient's size). ``run.json`` records
-the choice (:func:`objective_summary`).
+exceeded, with ``U`` 1 GFLOPs (``flops_unit: gflops``, the paper) or the budget (``flops_unit:
+budget``, the default). AdamW moves each alpha by about its learning rate in the direction of
+that sum's sign, so the budget binds when ``lambda * F_li / U`` outweighs the task gradient
+(measured at 64 x 64 on the full space at initialisation, one validation batch of 4:
+``|dL_task/dw|`` median 0.002, 90th percentile 0.046, largest 0.24). A candidate's FLOPs scale
+with the input area: at 512 x 512 they are about 64 times those at 64 x 64 (:func:`hinge_scale`
+reads them off the analytic tables). In GFLOPs with the paper's lambda 0.1 -> 1 the penalty per
+unit weight at lambda 1 is ``F_li / 1e9``: median 0.04 (up to 1.2) at 512 x 512, where the paper
+ran, but 64 times less at 64 x 64 (median 7e-4, up to 0.018), below the task gradient on most
+candidates: there the paper's hinge does not bind. In budgets, ``F_li / B`` does not change with
+the resolution when the budget is the same share of the supernet, so one lambda (10 -> 100)
+gives a penalty per unit weight of median 0.4-1.4 at lambda 100 (README's 0.05 GFLOPs at 64 x
+64; the paper's 10 and 5 GFLOPs at 512 x 512), above the task gradient (at that measurement: on
+35 % of the candidates for the paper's hinge at lambda 1, on 95 % for this one at lambda 10, 97
+% at 100): the budget binds at 64 x 64 as at 512 x 512, as far as the architecture learning rate
+lets the alphas move (AdamW moves each by at most about its learning rate per step, whatever the
+gradient's size). ``run.json`` records the choice (:func:`objective_summary`).
 
 Task losses (on ``(N, K, h, w)`` predictions and Gaussian targets, keypoints weighted by their
 visibility so that an absent keypoint counts for nothing):

@@ -45,7 +45,12 @@ class EvalSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    n: int = Field(64, ge=1, description="synthetic test scenes (after train + validation)")
+    n: int | None = Field(
+        64,
+        ge=1,
+        description="test samples: synthetic scenes after train + validation, or the "
+        "first n of `data` (None: all of `data`)",
+    )
     data: str | None = Field(None, description="a data directory instead of synthetic scenes")
     layout: str = Field("synthetic", description="layout of `data`: synthetic, bop, speedplus")
     split: str | None = None

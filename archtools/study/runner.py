@@ -89,6 +89,8 @@ def _test_samples(cfg: StudyConfig, spec: ArchSpec) -> Any:
         from archtools.data.synthetic import SyntheticDataset
         from archtools.search.config import build_search_config
 
+        if ev.n is None:
+            raise ArchtoolsError("eval.n: give the number of synthetic test scenes")
         base = build_search_config({**cfg.common, **cfg.search})
         first = base.train_size + base.val_size
         ds = SyntheticDataset(first + ev.n, h, w, k, base.data_seed)
