@@ -163,3 +163,43 @@ def test_prepare_run_dir_rules(tmp_path: Path) -> None:
         prepare_run_dir(run, resume=False)
     assert prepare_run_dir(run, resume=False, restart=True) == "restart"
     assert sorted(p.name for p in run.iterdir()) == ["notes.txt"]
+
+
+def test_runinfo_reads_an_archtools_run_as_written(tmp_path: Path) -> None:
+    import yaml
+
+    from archtools.analysis.runinfo import run_info
+
+    run = tmp_path / "run"
+    result = run_search(build_search_config({**TINY, "steps": 2}), run)
+    scalars = pd.read_csv(run / "scalars.csv")
+    info = run_info(run, scalars=scalars)
+    assert (info.height, info.width, info.keypoints, info.gate) == (32, 32, 9, "polarized")
+    assert info.budget_gflops == result.summary["budget_gflops"]
+    assert info.budget_source == info.resolution_source == "config (config.yaml)"
+    assert info.notes == []
+    # a config without its budget is an error naming the file, never a budget worked back
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    del cfg["budget_gflops"]
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ArchtoolsError, match=r"config\.yaml: key 'budget_gflops' missing"):
+        run_info(run, scalars=scalars)
+    (run / "config.yaml").unlink()
+    with pytest.raises(ArchtoolsError, match=r"run\.json\) without its config\.yaml"):
+        run_info(run)
+
+
+def test_runinfo_refuses_a_directory_that_is_no_run_and_keeps_foreign_traces(
+    tmp_path: Path,
+) -> None:
+    from archtools.analysis.runinfo import run_info
+    from archtools.analysis.synth import synth_run
+    from archtools.analysis.trace import read_trace
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ArchtoolsError, match="not a run directory"):
+        run_info(tmp_path / "empty")
+    foreign = synth_run(tmp_path / "foreign", steps=40, height=64, width=64, config=False)
+    trace = read_trace(foreign)  # SPEC section 8: the trace alone is enough
+    assert trace.info.resolution_source.startswith("default")
+    assert trace.info.budget_source.startswith("inferred from scalars")
