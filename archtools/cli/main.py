@@ -11,11 +11,10 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-import warnings
 
 import typer
 
-from archtools.cli.output import show_warning
+from archtools.cli.output import install_warnings
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
 
 app = typer.Typer(
@@ -108,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     """
     debug = os.environ.get("ARCHTOOLS_DEBUG") == "1"
     if not debug:
-        warnings.showwarning = show_warning
+        install_warnings()
     try:
         app(args=argv, standalone_mode=True)
     except (ArchtoolsError, ArchtoolsFailure) as exc:

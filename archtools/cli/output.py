@@ -120,6 +120,14 @@ _warned: set[str] = set()
 """Warning lines :func:`show_warning` printed in this process (:func:`say` skips them)."""
 
 
+def install_warnings() -> None:
+    """Print Python warnings as :func:`show_warning` lines from now on (the CLI's ``main``)."""
+    import warnings
+
+    _warned.clear()
+    warnings.showwarning = show_warning
+
+
 def say(line: str) -> None:
     """Print one remark line to stderr, unless :func:`show_warning` printed it already."""
     if line not in _warned:
