@@ -1,4 +1,9 @@
-"""The native depthwise weight-gradient kernel against aten's, on real compiled code."""
+"""The native kernels against aten, on real compiled code; the builder; the wrappers' checks.
+
+Every test here is marked ``native``: ``.ci/run`` reruns them with each build
+(``ARCHTOOLS_NATIVE_ISA=avx2``: without AVX-512; ``avx512``: compiled, and run where the CPU
+has AVX-512F; ``ARCHTOOLS_NATIVE=0``: the refusal tests only, which need no library).
+"""
 
 from __future__ import annotations
 
@@ -8,10 +13,15 @@ import sys
 import pytest
 import torch
 
+from archtools.errors import ArchtoolsError
 from archtools.nn.fused import kernels
+from archtools.nn.fused.kernels import build
 from archtools.nn.fused.ops import depthwise_conv
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason=kernels.load_error())
+pytestmark = pytest.mark.native
+needs_lib = pytest.mark.skipif(
+    not kernels.available(), reason=f"native kernels not loaded: {kernels.load_error()}"
+)
 
 CASES = [  # (channels, size, kernel, stride): tails of the 32-channel block, strides 1 and 2
     (16, 9, 5, 1), (40, 8, 7, 2), (64, 4, 7, 1), (33, 11, 5, 2), (7, 5, 7, 1), (96, 16, 3, 1),
@@ -30,6 +40,7 @@ def _aten(g: torch.Tensor, x: torch.Tensor, k: int, s: int) -> torch.Tensor:
     )[1]
 
 
+@needs_lib
 @pytest.mark.parametrize(("c", "h", "k", "s"), CASES)
 def test_weight_grad_matches_aten(c: int, h: int, k: int, s: int) -> None:
     gen = torch.Generator().manual_seed(c * 100 + h)
@@ -42,6 +53,7 @@ def test_weight_grad_matches_aten(c: int, h: int, k: int, s: int) -> None:
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4)
 
 
+@needs_lib
 def test_threads_split_rows_alike() -> None:
     x = torch.randn(4, 40, 12, 12)
     g = torch.randn(4, 40, 12, 12)
@@ -56,6 +68,7 @@ def test_threads_split_rows_alike() -> None:
     torch.testing.assert_close(one, two, rtol=1e-5, atol=1e-5)
 
 
+@needs_lib
 def test_depthwise_conv_uses_it_and_matches_autograd() -> None:
     x = torch.randn(2, 24, 10, 10, requires_grad=True)
     w = torch.randn(24, 1, 7, 7, requires_grad=True)
@@ -74,6 +87,7 @@ def test_switched_off_by_environment() -> None:
     assert out.stdout.strip() == "False"
 
 
+@needs_lib
 @pytest.mark.parametrize("size", [9, 20])  # 20: the register-blocked strips run too
 def test_channel_range_in_place(size: int) -> None:
     """A channel range of a wider channels-last tensor, and a narrower kernel inside it."""
@@ -86,6 +100,7 @@ def test_channel_range_in_place(size: int) -> None:
     torch.testing.assert_close(centre, full[:8, :, 1:4, 1:4], rtol=1e-4, atol=1e-4)
 
 
+@needs_lib
 @pytest.mark.parametrize(("rows", "cols"), [(37, 13), (4096, 96)])  # serial; split in threads
 def test_batch_norm_silu_kernels_match_autograd(rows: int, cols: int) -> None:
     gen = torch.Generator().manual_seed(rows)
@@ -116,6 +131,7 @@ def test_batch_norm_silu_kernels_match_autograd(rows: int, cols: int) -> None:
         torch.testing.assert_close(g.double(), w, rtol=1e-4, atol=1e-4)
 
 
+@needs_lib
 @pytest.mark.parametrize(("n", "hw"), [(3, 7), (4, 1024)])  # serial; split in threads
 @pytest.mark.parametrize("q", [8, 12, 20, 6])  # 8-20: register-blocked forward rows; 6: loop
 def test_fused_projection_kernels_match_autograd(n: int, hw: int, q: int) -> None:
@@ -169,6 +185,7 @@ DW_ACT_CASES = [  # (n, channels, h, w, [(kernel, stride)]): channel tails, odd 
 ]  # fmt: skip
 
 
+@needs_lib
 @pytest.mark.parametrize(("n", "c", "h", "w", "convs"), DW_ACT_CASES)
 @pytest.mark.parametrize("act", [True, False])
 def test_dw_act_matches_conv_of_the_activation(
@@ -195,6 +212,7 @@ def test_dw_act_matches_conv_of_the_activation(
     assert mean is None and var is None and out.shape[1] == c
 
 
+@needs_lib
 def test_dw_act_threads_alike() -> None:
     """The work items (sample, channel group) are each written by one thread: same bits."""
     z = torch.randn(4 * 20 * 20, 96)
@@ -222,3 +240,94 @@ def test_dw_act_refuses_other_strides() -> None:
     z, sc, sh = torch.randn(36, 8), torch.rand(8), torch.randn(8)
     with pytest.raises(ValueError, match="strides must be 1 or 2"):
         kernels.dw_act(z, (1, 6, 6), sc, sh, [(torch.randn(8, 1, 3, 3), 3)])
+
+
+def test_return_codes_match_the_header() -> None:
+    """Every non-zero ``ak_status`` of the C header has its meaning in Python, and back."""
+    header = (build.source_dir() / "archtools_kernels.h").read_text()
+    codes = {int(v) for v in __import__("re").findall(r"AK_[A-Z_]+ = (\d+)", header)}
+    assert codes - {0} == set(kernels.STATUS)
+
+
+@pytest.mark.skipif(kernels.disabled(), reason="ARCHTOOLS_NATIVE=0: nothing is compiled")
+def test_the_selected_build_compiles() -> None:
+    """The build ``ARCHTOOLS_NATIVE_ISA`` selects compiles (CI: auto, avx2, avx512); it runs
+    where this CPU has its instruction set, and :func:`kernels.available` says why not."""
+    b = build.compile_library()
+    assert b.path.exists() and b.isa == build.isa_setting()
+    if b.isa == "avx2":
+        assert "-mno-avx512f" in b.command and b.resolved != "avx512"
+    if b.isa == "avx512":
+        assert b.resolved == "avx512"
+    why = build.runnable(b)
+    assert kernels.available() == (why == "")
+    if why:
+        assert "AVX-512" in kernels.load_error()
+
+
+def _bad(t: torch.Tensor, what: str) -> torch.Tensor:
+    if what == "transposed":
+        return t.t().contiguous().t()  # the same values, column-major
+    if what == "float64":
+        return t.double()
+    if what == "meta":
+        return t.to("meta")
+    return t[:, :-1]  # wrong shape (and a strided view)
+
+
+@pytest.mark.parametrize("what", ["transposed", "float64", "meta"])
+def test_bn_stats_refuses_what_it_cannot_read(what: str) -> None:
+    """Without the check a transposed matrix gave a wrong mean, float64 gave inf."""
+    z = torch.randn(40, 6)
+    with pytest.raises(ArchtoolsError, match=r"bn_stats: rows (is not contiguous|is torch"
+                                             r"\.float64|is on device meta)"):  # fmt: skip
+        kernels.bn_stats(_bad(z, what))
+
+
+@pytest.mark.parametrize("what", ["transposed", "float64", "meta", "shape"])
+def test_wrappers_name_the_bad_argument(what: str) -> None:
+    gen = torch.Generator().manual_seed(0)
+    r, c, n, q = 32, 12, 2, 4
+    z = torch.randn(r, c, generator=gen)
+    sc, sh = torch.rand(c, generator=gen), torch.randn(c, generator=gen)
+    ends = torch.tensor([5, 12])
+    mult, wt = torch.rand(n, c, generator=gen), torch.randn(q, c, generator=gen)
+    gz2 = torch.randn(r, 2 * q, generator=gen)
+    mean, inv = z.mean(0), torch.ones(c)
+    calls = {
+        "silu_affine": lambda b: kernels.silu_affine(b(z), sc, sh),
+        "silu_pool": lambda b: kernels.silu_pool(b(z), sc, sh, n),
+        "proj_forward": lambda b: kernels.proj_forward(b(z), sc, sh, mult, wt, ends),
+        "proj_backward": lambda b: kernels.proj_backward(z, sc, sh, b(gz2), ends, n),
+        "bn_silu_backward": lambda b: kernels.bn_silu_backward(b(gz2[:, :c]), z, sc, sh, mean,
+                                                               inv),  # fmt: skip
+        "dw_act": lambda b: kernels.dw_act(b(z), (2, 4, 4), sc, sh,
+                                           [(torch.randn(c, 1, 3, 3), 1)]),  # fmt: skip
+    }
+    names = {"proj_backward": "gz2", "bn_silu_backward": "ga"}
+    for fn, call in calls.items():
+        arg = names.get(fn, "rows")
+        with pytest.raises(ArchtoolsError, match=f"{fn}: {arg} "):
+            call(lambda t: _bad(t, what))
+
+
+def test_dw_weight_grad_checks_shapes_and_device() -> None:
+    x, g = torch.randn(2, 8, 6, 6), torch.randn(2, 8, 6, 6)
+    with pytest.raises(ArchtoolsError, match="dw_weight_grad: g has shape"):
+        kernels.dw_weight_grad(g[:, :, :5], x, 5, 1, 2)
+    with pytest.raises(ArchtoolsError, match="dw_weight_grad: x is torch.float64"):
+        kernels.dw_weight_grad(g.double(), x.double(), 5, 1, 2)
+    with pytest.raises(ArchtoolsError, match="dw_weight_grad: x is on device meta"):
+        kernels.dw_weight_grad(g.to("meta"), x.to("meta"), 5, 1, 2)
+    with pytest.raises(ArchtoolsError, match="channels must be"):
+        kernels.dw_weight_grad(g, x, 5, 1, 2, (4, 9))
+
+
+@needs_lib
+def test_dw_weight_grad_takes_any_layout() -> None:
+    """Layouts it copies itself give the channels-last result."""
+    x = torch.randn(2, 8, 7, 7).contiguous(memory_format=torch.channels_last)
+    g = torch.randn(2, 8, 7, 7).contiguous(memory_format=torch.channels_last)
+    ref = kernels.dw_weight_grad(g, x, 5, 1, 2)
+    torch.testing.assert_close(kernels.dw_weight_grad(g.contiguous(), x.contiguous(), 5, 1, 2),
+                               ref)  # fmt: skip
