@@ -462,9 +462,10 @@ def verify_dialect_arch(
     return Check(f"{arch.compact_id()} at {height}x{width}", "flops", cost.total_flops, measured)
 
 
-PROOF_LAYERS = (0, 1, 3, 12)
-"""Layers whose every candidate the dialect proofs run by default: stride 1 without identity,
-stride 2, identity residual, stride 1 with a channel change at the coarsest resolution."""
+PROOF_LAYERS = (1, 3)
+"""Layers whose every candidate the part-by-part dialect proofs run (a stride-2 layer and an
+identity-residual one: every op form of a candidate occurs on them); the whole supernet, all
+layers at once, is checked by :func:`verify_dialect_supernet`."""
 
 PROOF_EVAL_SIZES = ((64, 64), (32, 32))
 """Input sizes of the eval-mode proofs (32 is the macro table's minimum)."""
@@ -480,3 +481,24 @@ def proof_archs(seed: int = 7) -> list[Arch]:
 
     archs = SearchSpace.full().sample(len(FUSION_NAMES), rng=seed)
     return [Arch(a.masks, k) for k, a in enumerate(archs)]
+
+
+def verify_dialect_supernet(
+    dialect: str,
+    height: int,
+    width: int,
+    keypoints: int = DEFAULT_KEYPOINTS,
+    training: bool = False,
+) -> Check:
+    """The network holding every candidate on every layer and every fusion, in one tool run.
+
+    Its count is the sum of every part's (the candidates' outputs and the fusions' are summed,
+    additions that no dialect counts), so this one run checks the whole table at once;
+    :func:`verify_dialect` checks the parts one by one.
+    """
+    from archtools.nn import build_all_candidates_network
+
+    model = build_all_candidates_network(keypoints)
+    analytic = space_costs(height, width, keypoints, dialect, training).supernet_flops
+    measured = tool_count(TOOL_OF[dialect], model, torch.zeros(1, 3, height, width), training)
+    return Check(f"supernet at {height}x{width}", "flops", analytic, measured)

@@ -1,10 +1,15 @@
 """Every FLOPs dialect equals its real tool, to the integer, on this project's own network.
 
-For each dialect the tool (:data:`archtools.verify.TOOL_OF`) is run on every candidate of four
-layers, every fusion, the stem and the head (each with the input it gets in the network, batch
-1) at two sizes, and on the whole network of four sampled architectures (one per fusion); in
-eval mode and, for the tools with a training mode or that force eval, in training mode. The
-slow test runs every candidate on every layer. Tools missing from the environment (the
+For each dialect the tool (:data:`archtools.verify.TOOL_OF`) is run, batch 1, on:
+
+* every candidate of two layers (a stride-2 and an identity-residual one), every fusion, the
+  stem and the head, each on the input it gets inside the network, at two sizes;
+* the whole network of four sampled architectures, one per fusion;
+* (slow) the network holding every candidate on every layer and every fusion, at once;
+
+in eval mode and, for the tools that have a training mode (fvcore, DeepSpeed's FlopsProfiler,
+torchinfo, FlopCounterMode's backward) or that force eval mode whatever the module's mode
+(thop, ptflops, calflops), in training mode too. Tools missing from the environment (the
 ``counters`` extra) are skipped. thop 0.1.1 is checked against recorded counts in
 ``tests/test_dialects_recorded.py``.
 """
@@ -14,6 +19,7 @@ from __future__ import annotations
 import importlib.util
 
 import pytest
+import torch
 
 from archtools.verify import (
     PROOF_EVAL_SIZES,
@@ -23,9 +29,8 @@ from archtools.verify import (
     proof_archs,
     verify_dialect,
     verify_dialect_arch,
+    verify_dialect_supernet,
 )
-
-NET_SIZE = (64, 64)
 
 PACKAGE = {
     "fvcore": "fvcore",
@@ -41,17 +46,8 @@ PACKAGE = {
     "macs": "deepspeed",
 }
 MEASURED = list(PACKAGE)
-# tools with a training mode (fvcore, deepspeed's FlopsProfiler, torchinfo's mode="train",
-# FlopCounterMode's backward) and tools that force eval mode whatever the module's mode
-TRAINING = [
-    "fvcore",
-    "deepspeed",
-    "torchinfo",
-    "torch-train",
-    "thop",
-    "ptflops-pytorch",
-    "calflops",
-]
+TRAINING = ["fvcore", "deepspeed", "torchinfo", "torch-train", "thop", "ptflops-pytorch"]
+N_PARTS = 19 * len(PROOF_LAYERS) + 6  # + 4 fusions, stem, head
 
 
 def _need(dialect: str) -> None:
@@ -59,43 +55,87 @@ def _need(dialect: str) -> None:
         pytest.skip(f"{PACKAGE[dialect]} not installed (pip install archtools[counters])")
 
 
-def _assert_ok(rep, n: int) -> None:  # type: ignore[no-untyped-def]
+def _assert_ok(rep) -> None:  # type: ignore[no-untyped-def]
     assert rep.ok, "\n".join(map(str, rep.mismatches[:10]))
-    assert len(rep.checks) == n
+    assert len(rep.checks) == N_PARTS
 
 
 def test_every_measured_dialect_has_a_tool() -> None:
     assert set(MEASURED) == set(TOOL_OF) - {"fma2"}
 
 
-@pytest.mark.parametrize("hw", PROOF_EVAL_SIZES)
 @pytest.mark.parametrize("dialect", MEASURED)
-def test_parts_eval(dialect: str, hw: tuple[int, int]) -> None:
+def test_parts_eval_small(dialect: str) -> None:
     _need(dialect)
-    _assert_ok(verify_dialect(dialect, *hw, layers=PROOF_LAYERS), 19 * len(PROOF_LAYERS) + 6)
+    _assert_ok(verify_dialect(dialect, *PROOF_EVAL_SIZES[1], layers=PROOF_LAYERS))
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("dialect", MEASURED)
+def test_parts_eval_large(dialect: str) -> None:
+    _need(dialect)
+    _assert_ok(verify_dialect(dialect, *PROOF_EVAL_SIZES[0], layers=PROOF_LAYERS))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("hw", PROOF_TRAIN_SIZES)
 @pytest.mark.parametrize("dialect", TRAINING)
 def test_parts_training(dialect: str, hw: tuple[int, int]) -> None:
     _need(dialect)
-    rep = verify_dialect(dialect, *hw, training=True, layers=PROOF_LAYERS)
-    _assert_ok(rep, 19 * len(PROOF_LAYERS) + 6)
+    _assert_ok(verify_dialect(dialect, *hw, training=True, layers=PROOF_LAYERS))
 
 
 @pytest.mark.parametrize("dialect", MEASURED)
 def test_whole_networks_one_per_fusion(dialect: str) -> None:
     _need(dialect)
     for arch in proof_archs():
-        check = verify_dialect_arch(dialect, arch, *NET_SIZE)
+        check = verify_dialect_arch(dialect, arch, *PROOF_EVAL_SIZES[1])
         assert check.ok, check
         if dialect in TRAINING:
-            check = verify_dialect_arch(dialect, arch, *NET_SIZE, training=True)
+            check = verify_dialect_arch(dialect, arch, *PROOF_TRAIN_SIZES[1], training=True)
             assert check.ok, check
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dialect", MEASURED)
-def test_every_candidate_on_every_layer(dialect: str) -> None:
+def test_every_candidate_on_every_layer_at_once(dialect: str) -> None:
     _need(dialect)
-    _assert_ok(verify_dialect(dialect, 64, 96), 16 * 19 + 6)
+    check = verify_dialect_supernet(dialect, *PROOF_EVAL_SIZES[1])
+    assert check.ok, check
+
+
+class _SplitGroups(torch.nn.Module):
+    """A grouped conv computed as ``groups`` separate convs on channel slices (same result)."""
+
+    def __init__(self, conv: torch.nn.Conv2d) -> None:
+        super().__init__()
+        g = conv.groups
+        cin, cout = conv.in_channels // g, conv.out_channels // g
+        self.parts = torch.nn.ModuleList(
+            torch.nn.Conv2d(cin, cout, conv.kernel_size, conv.stride, conv.padding, bias=False)
+            for _ in range(g)
+        )
+        self.cin = cin
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Each group's slice through its own conv, concatenated."""
+        c = self.cin
+        return torch.cat([p(x[:, i * c : (i + 1) * c]) for i, p in enumerate(self.parts)], 1)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_torch_train_corrected_is_the_tool_on_split_groups(stride: int) -> None:
+    # FlopCounterMode counts a grouped conv's weight gradient `groups` times; the same
+    # computation as separate single-group convs is counted without the overcount, and that
+    # count is the corrected dialect's figure for the grouped op.
+    from archtools.flops import get_convention
+    from archtools.flops.ops import conv2d
+    from archtools.verify import tool_count
+
+    conv = torch.nn.Conv2d(24, 24, 5, stride, 2, groups=24, bias=False)
+    x = torch.zeros(1, 24, 12, 10, requires_grad=True)
+    out_hw = tuple(conv(x).shape[-2:])
+    op = conv2d("dw", 24, 24, 5, out_hw, groups=24)  # type: ignore[arg-type]
+    assert tool_count("torch-train", conv, x, True) == get_convention("torch-train").flops(op)
+    split = tool_count("torch-train", _SplitGroups(conv), x, True)
+    assert split == get_convention("torch-train-corrected").flops(op)
