@@ -10,8 +10,9 @@ indices`): for 0, 1, 2 workers, images per second of
 - **plain**: from the cache, unaugmented (the validation batches);
 
 after one warm-up batch (which starts the workers), plus the rate of the check that fills the
-cache. Next to it, the search step at the same size (the fused supernet on the CPU, float32,
-one warm-up and one timed step, :func:`archtools.bench.search.run_step_bench`), and the
+cache. Next to it, the search step at the same size: measured (``step_time=True``: the fused
+supernet on the CPU, float32, one warm-up and one timed step,
+:func:`archtools.bench.search.run_step_bench`) or scaled from :data:`REFERENCE_STEP`; and the
 workers a GPU step would need: per step the loader makes one augmented training batch and one
 plain validation batch, so ``workers = ceil((B * t_aug + B * t_plain) / T_step)`` with the
 per-image times ``t`` of one worker; the GPU step time ``T_step`` was not measured here (no
@@ -32,6 +33,14 @@ from archtools.io import atomic_write_text
 
 GPU_STEP_TIMES = (0.1, 0.25, 0.5, 1.0)
 """Assumed GPU search-step times (s) the report sizes the workers for."""
+REFERENCE_STEP: dict[str, Any] = {
+    "size": 128,
+    "batch": 8,
+    "step_s": 2.394,
+    "source": "reports/bench-supernet.md (fast supernet, CPU, 2 threads)",
+}
+"""The measured CPU search step the report scales to its size when it does not measure one
+(the supernet's arithmetic, hence the step, grows with the pixels and the batch)."""
 
 
 def _fixture(root: Path, n: int) -> Path:
@@ -69,7 +78,7 @@ def run_data_bench(
     batch: int = 8,
     sources: int = 24,
     step_batch: int = 2,
-    step_time: bool = True,
+    step_time: bool = False,
 ) -> dict[str, Any]:
     """Measure the loader (and the search step); see the module docstring."""
     from archtools.bench.supernet import cpu_info
@@ -124,7 +133,16 @@ def run_data_bench(
                             batch=step_batch)  # fmt: skip
         r = st["rows"][0]
         res["search_step"] = {"batch": step_batch, "step_s": r["step_s"], "error": r["error"],
-                              "threads": st["threads"]}  # fmt: skip
+                              "threads": st["threads"], "source": "measured"}  # fmt: skip
+    else:
+        ref = REFERENCE_STEP
+        scale = (size / ref["size"]) ** 2 * batch / ref["batch"]
+        source = (
+            f"scaled from {ref['step_s']} s at {ref['size']}x{ref['size']}, batch "
+            f"{ref['batch']} in {ref['source']} by pixels x batch ({scale:g}x)"
+        )
+        res["search_step"] = {"batch": batch, "step_s": round(ref["step_s"] * scale, 1),
+                              "error": None, "threads": 2, "source": source}  # fmt: skip
     return res
 
 
@@ -160,12 +178,17 @@ def write_data_report(res: dict[str, Any], out: str | Path) -> None:
     st = res.get("search_step")
     if st:
         if st["step_s"]:
+            how = (
+                "measured here with `run_step_bench`, 1 warm-up + 1 timed step"
+                if st["source"] == "measured"
+                else f"not measured at this size: {st['source']}"
+            )
             lines.append(
                 f"Search step at {size}x{size} (fused supernet, CPU float32, {st['threads']} "
-                f"threads, batch {st['batch']}, measured here with `run_step_bench`, 1 warm-up "
-                f"+ 1 timed step): **{st['step_s']:.1f} s**, i.e. "
+                f"threads, batch {st['batch']}; {how}): **{st['step_s']:.1f} s**, i.e. "
                 f"{2 * st['batch'] / st['step_s']:.2f} images/s consumed (a train and a "
-                "validation batch per step): on the CPU one worker is far more than enough."
+                f"validation batch per step); workers that keeps fed: "
+                f"{math.ceil(st['batch'] * (pi['cache'] + pi['plain']) / 1e3 / st['step_s'])}."
             )
         else:
             lines.append(f"Search step at {size}x{size}: not measured ({st['error']}).")

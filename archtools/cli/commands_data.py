@@ -139,19 +139,23 @@ def bench_data(
     size: int = typer.Option(512, "--size", help="Input side (square)."),
     images: int = typer.Option(96, "--images", help="Images loaded per measurement."),
     workers: str = typer.Option("0,1,2", "--workers", help="Worker counts to measure."),
+    measure_step: bool = typer.Option(
+        False, "--measure-step", help="Measure the CPU search step at --size (slow at 512)."
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Loader throughput (images/s, with augmentation) against the search step time."""
     from archtools.bench.data import run_data_bench, write_data_report
 
     counts = [int(x) for x in workers.split(",") if x.strip()]
-    res = run_data_bench(size=size, images=images, workers=counts)
+    res = run_data_bench(size=size, images=images, workers=counts, step_time=measure_step)
     write_data_report(res, out)
-    rows = [[r["workers"], r["images_per_s"], r["ms_per_image"]] for r in res["loader"]]
+    keys = ("disk_images_per_s", "cache_images_per_s", "plain_images_per_s")
+    rows = [[r["workers"], *(r[k] for k in keys)] for r in res["loader"]]
     emit(
         Output(
             data=res,
-            tables=[Table(["workers", "images/s", "ms/image"], rows, title="loader")],
+            tables=[Table(["workers", "disk", "cache", "plain"], rows, title="loader img/s")],
             summary=[("report", str(out)), ("workers for a GPU step", str(res["gpu_workers"]))],
         ),
         fmt,

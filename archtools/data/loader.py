@@ -110,6 +110,11 @@ class Skipped:
     error: str
 
 
+# The workers leave OpenCV's threads as they are: ``cv2.setNumThreads`` in a worker hangs when
+# the parent had started OpenCV's thread pool before the fork (it joins threads the child does
+# not have), which the benchmark's fixture export did.
+
+
 def _own_generator() -> torch.Generator:
     """A generator of the loader's own. A DataLoader draws its workers' base seed from it,
     which would otherwise advance the global torch generator (and so change the search's
@@ -120,12 +125,6 @@ def _own_generator() -> torch.Generator:
 
 def _identity(batch: list[Any]) -> list[Any]:
     return batch
-
-
-def _worker_init(_: int) -> None:
-    import cv2
-
-    cv2.setNumThreads(1)  # the workers are the parallelism
 
 
 class _Scan(Dataset):
@@ -218,7 +217,7 @@ class SplitItems(Dataset):
         scan = _Scan(self, self._shard)
         if num_workers > 0 and len(scan) > 1:
             loader: Any = DataLoader(scan, batch_size=8, num_workers=num_workers,
-                                     collate_fn=_identity, worker_init_fn=_worker_init,
+                                     collate_fn=_identity,
                                      generator=_own_generator())  # fmt: skip
             results: Iterator[Any] = (r for batch in loader for r in batch)
         else:
@@ -359,7 +358,7 @@ class StepLoader:
         self.sampler = _StepSampler(order)
         self.loader: DataLoader = DataLoader(
             items, batch_sampler=self.sampler, num_workers=num_workers,
-            collate_fn=collate, pin_memory=pin_memory, worker_init_fn=_worker_init,
+            collate_fn=collate, pin_memory=pin_memory,
             persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,
             generator=_own_generator(),
         )  # fmt: skip
