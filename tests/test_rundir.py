@@ -47,8 +47,12 @@ def test_a_held_lock_refuses_with_pid_and_host(tmp_path: Path) -> None:
     run = tmp_path / "run"
     with RunLock(run), pytest.raises(ArchtoolsError, match=rf"in use by pid {os.getpid()} on \S+"):
         run_search(build_search_config({**TINY, "steps": 1}), run)
-    result = run_search(build_search_config({**TINY, "steps": 1}), run)  # released: it runs
-    assert result.summary["status"] == "complete"
+    result = run_search(build_search_config({**TINY, "steps": 1, "checkpoint_every": 1}), run)
+    assert result.summary["status"] == "complete"  # released: it ran
+    more = build_search_config({**TINY, "steps": 2, "checkpoint_every": 1})
+    with RunLock(run), pytest.raises(ArchtoolsError, match="in use by pid"):
+        run_search(more, run, resume=True)  # a resume while the run lives is refused too
+    assert run_search(more, run, resume=True).summary["steps_done"] == 2
 
 
 def test_the_lock_of_a_killed_process_does_not_block(tmp_path: Path) -> None:

@@ -9,16 +9,17 @@
   (:meth:`RunLoop.wrap_ddp`), AMP (:meth:`Runtime.autocast`, the loss scalers), the CUDA
   settings of the config (:func:`apply_cuda_settings`, on CUDA only);
 - **the non-finite stop**: the step's losses stay on the device; every ``log_every`` steps (and
-  before every checkpoint) they are copied once, and the first non-finite one stops the run
-  with an :class:`~archtools.errors.ArchtoolsFailure` naming its step (the rows before it are
-  written, ``checkpoints/last.pt`` is left as it was: the last good one);
+  before every checkpoint) they are copied once, and the first non-finite one on any rank
+  stops the run with an :class:`~archtools.errors.ArchtoolsFailure` naming its step (the rows
+  before it are written, ``checkpoints/last.pt`` is left as it was: the last good one);
 - **checkpoints and resume**: ``checkpoints/last.pt`` every ``checkpoint_every`` steps and at
   the end; a resume loads it to the CPU (``weights_only``) and moves each part explicitly: the
   weights into the model, the optimiser state onto its parameters' device (``load_state_dict``
   does that), the torch/numpy RNG states stay CPU tensors, each rank's CUDA RNG state goes to
   its device. A resume of a finished run changes nothing (``RunLoop.finished``);
-- **SIGTERM** (a preempted job): the loop ends the step it is in, writes a checkpoint and stops
-  with :class:`RunStopped`; ``--resume`` continues.
+- **SIGTERM** (a preempted job): the loop ends the step it is in (under DDP the ranks agree
+  at the next ``log_every`` step), writes a checkpoint and stops with :class:`RunStopped`;
+  ``--resume`` continues.
 
 Test-only faults are :class:`Hooks`, an argument of the loop, never a config key.
 
@@ -40,7 +41,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -274,15 +275,15 @@ class RunLoop:
         """Keep a step's loss (on the device) for the next check."""
         self.losses.append((step, phase, loss.detach()))
 
-    def check_finite(self) -> int | None:
-        """Check the kept losses (a collective); return the first bad step, or None."""
-        bad = first_bad(self.losses) if self.losses else None
+    def check_finite(self) -> tuple[int, str, float] | None:
+        """Check the kept losses (a collective); the first bad ``(step, phase, value)`` over
+        every rank, or None."""
+        mine = first_bad(self.losses) if self.losses else None
         self.losses = []
-        if not self.rt.any_rank(bad is not None):
-            return None
-        if bad is None:
-            raise ArchtoolsFailure("non-finite loss on another rank: the run stopped")
-        return bad[0]
+        if self.rt.world == 1:
+            return mine
+        found = [cast(tuple[int, str, float], b) for b in self.rt.gather_objects(mine) if b]
+        return min(found) if found else None
 
     def stop_nonfinite(self, step: int, phase: str, value: float) -> None:
         """Write the failed summary and raise.
@@ -375,16 +376,14 @@ class RunLoop:
 
     def _flush_checked(self, s: int) -> None:
         """Check the losses kept since the last flush, write the good steps' rows."""
-        pending = list(self.losses)
         bad = self.check_finite()
         if bad is None:
             self.flush(s)
             return
-        value = next(float(t) for st, _, t in pending if st == bad and not torch.isfinite(t))
-        phase = next(p for st, p, t in pending if st == bad and not torch.isfinite(t))
-        self.flush(bad - 1)
-        self.step = bad - 1
-        self.stop_nonfinite(bad, phase, value)
+        step, phase, value = bad
+        self.flush(step - 1)
+        self.step = step - 1
+        self.stop_nonfinite(step, phase, value)
 
     # -- what a subclass says ----------------------------------------------------------------
     def run_step(self, s: int) -> None:
