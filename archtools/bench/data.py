@@ -92,7 +92,7 @@ def run_data_bench(
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         root = _fixture(Path(tmp), sources)
-        opts = DataConfig(dir=str(root), layout="bop")
+        opts = DataConfig.model_validate({"dir": str(root), "layout": "bop"})
         sp = open_splits(opts, height=size, width=size, keypoints=9, train_size=1, val_size=1,
                          val_fraction=0.01, data_seed=0)  # fmt: skip
         kw: dict[str, Any] = {"height": size, "width": size, "keypoints": 9}

@@ -101,13 +101,13 @@ def colour_map(mean: float, cfg: AugmentConfig, rng: np.random.Generator) -> np.
 
 def photometric(x: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
     """Brightness, contrast, saturation, hue, noise and blur of ``(H, W, 3)`` float32 in [0, 1]."""
-    x = cv2.transform(x, colour_map(float(x.mean()), cfg, rng))
+    x = np.asarray(cv2.transform(x, colour_map(float(x.mean()), cfg, rng)), np.float32)
     sigma = rng.uniform(0.0, cfg.noise)
     seed = int(rng.integers(2**31))
     if sigma > 0:  # OpenCV's generator (8x numpy's speed here), seeded from the item's
         cv2.setRNGSeed(seed)
-        noise = np.empty_like(x)
-        cv2.randn(noise, 0.0, sigma)
+        noise = np.empty(x.shape, np.float32)
+        cv2.randn(noise, 0.0, sigma)  # type: ignore[call-overload]  # scalars: the stubs miss them
         x += noise
     blur = rng.uniform(0.1, max(cfg.blur, 0.1))
     if cfg.blur > 0 and rng.random() < cfg.blur_p:
