@@ -1,4 +1,4 @@
-"""The fast supernet layer (archtools.nn.fused.layer): same function, gradients and state as the naive one.
+"""The fast supernet layer (archtools.nn.fused.layer): same function, gradients, state as naive.
 
 The naive reference is :class:`archtools.nn.MixedLayer` / ``Network(None, K)`` (every
 candidate run on its own and summed). Each test builds a naive module, a fast one sharing or
@@ -9,19 +9,22 @@ the alphas behind them) and batch-norm running statistics after the step.
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import pytest
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.overrides import TorchFunctionMode
 
 from archtools.errors import ArchtoolsError
 from archtools.flops import expected_flops, space_costs
 from archtools.nn import MixedLayer, Network
+from archtools.nn.fused import kernels
 from archtools.nn.fused.layer import FastMixedLayer, to_fast, to_naive
 from archtools.nn.fused.ops import depthwise_conv, seg_linear
-from archtools.search.prune import CandidatePruner
 from archtools.nn.gates import GATES, get_gate
+from archtools.search.prune import CandidatePruner
 from archtools.space import CANDIDATE_NAMES, LAYERS, NUM_LAYERS, get_candidate
 
 RESTRICTED = ["k3_e1_g3", "k5_e3_g5", "k7_e6_g3", "skip"]
@@ -194,46 +197,40 @@ def test_lean_recompute_equals_naive_and_keeps_less() -> None:
     assert saved[0] < saved[1] < saved[2]  # the K=3 chunk recomputes, the K=7 one keeps
 
 
-def test_lean_fused_projection_equals_aten_path(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.native
+def test_lean_fused_projection_equals_aten_path() -> None:
     """float32: SE + projection in the native kernels against the same step through aten."""
-    from archtools.nn.fused import kernels
-    from archtools.nn.fused import lean as fast_lean
-
     if not kernels.available():
         pytest.skip(f"native kernels not available: {kernels.load_error()}")
     names = ["k3_e1_g3", "k3_e3_g5", "k3_e6_g3", "k5_e6_g5", "k7_e3_g3", "k7_e6_g5"]
     _, fused = _pair(0, names, checkpoint="lean")
     unfused = copy.deepcopy(fused)
+    unfused.options = replace(fused.options, native_proj_max_q=0)  # the aten path
     x = torch.randn(2, 32, 16, 16)
     alpha = torch.rand(len(names)) + 0.5
-    assert fused.chunks()[0].blocks[0].g2.width <= fast_lean.FUSED_Q  # fused here
+    assert fused.chunks()[0].blocks[0].g2.width <= fused.options.native_proj_max_q  # fused
     y0, g0 = _step(fused, x, alpha, lambda a: a)
-    monkeypatch.setattr(fast_lean, "FUSED_Q", 0)
     y1, g1 = _step(unfused, x, alpha, lambda a: a)
     _close([y0, *g0], [y1, *g1], rtol=1e-4, atol=1e-5)  # float32 summation orders differ
     _buffers_close(fused, unfused)
 
 
+@pytest.mark.native
 @pytest.mark.parametrize(("layer", "recompute"), [(0, False), (0, True), (1, True)])
-def test_lean_native_depthwise_equals_onednn_path(
-    monkeypatch: pytest.MonkeyPatch, layer: int, recompute: bool
-) -> None:
+def test_lean_native_depthwise_equals_onednn_path(layer: int, recompute: bool) -> None:
     """float32 on a 16x16 plane: the depthwise convs in ``kernels.dw_act`` (the activation
     applied on the fly, statistics summed as written, the stride-1 input gradient) against
     the same step through oneDNN convs, and against naive."""
-    from archtools.nn.fused import kernels
-    from archtools.nn.fused import lean as fast_lean
-
     if not kernels.available():
         pytest.skip(f"native kernels not available: {kernels.load_error()}")
     names = ["k3_e1_g3", "k3_e3_g5", "k5_e6_g5", "k7_e3_g3", "k7_e6_g5", "skip"]
     naive, native = _pair(layer, names, checkpoint="lean", checkpoint_mb=0.0 if recompute else 1e3)
     onednn = copy.deepcopy(native)
+    onednn.options = replace(native.options, native_conv_min_px=10**9)  # oneDNN convs
     x = torch.randn(2, LAYERS[layer].cin, 16, 16)
     alpha = torch.rand(len(names)) + 0.5
-    assert fast_lean.DW_ACT_MIN_PX <= 16 * 16  # the native path runs here
+    assert native.options.native_conv_min_px <= 16 * 16  # the native path runs here
     y0, g0 = _step(native, x, alpha, lambda a: a)
-    monkeypatch.setattr(fast_lean, "DW_ACT_MIN_PX", 10**9)
     y1, g1 = _step(onednn, x, alpha, lambda a: a)
     _close([y0, *g0], [y1, *g1], rtol=1e-4, atol=1e-5)  # float32 summation orders differ
     _buffers_close(native, onednn)
@@ -242,6 +239,7 @@ def test_lean_native_depthwise_equals_onednn_path(
     _close(g0, g2, rtol=1e-3, atol=1e-4)
 
 
+@pytest.mark.native
 @pytest.mark.parametrize(
     ("layer", "names", "size"),
     [
@@ -423,3 +421,43 @@ def test_activations_option_reaches_the_layers() -> None:
     assert build_search_config({}, {"activations": "none"}).activations == "none"
     with pytest.raises(ArchtoolsError, match="activations"):
         build_search_config({}, {"activations": "sometimes"})
+
+
+
+class _HostData(TorchFunctionMode):
+    """Records what, on a GPU, would copy host data to the device (a blocking copy): indexing
+    by a Python list or a bool mask, and tensors built from Python data (``torch.tensor``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls: list[str] = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+        if func is torch.Tensor.__getitem__:
+            idx = args[1] if isinstance(args[1], tuple) else (args[1],)
+            for i in idx:
+                if isinstance(i, list) or (isinstance(i, Tensor) and i.dtype == torch.bool):
+                    self.calls.append(f"indexing by {type(i).__name__}")
+        elif func in (torch.tensor, torch.as_tensor):
+            self.calls.append(func.__name__)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("impl", ["naive", "fused"])
+def test_supernet_forward_on_meta_has_no_host_sync(impl: str) -> None:
+    """The whole forward and backward run on the meta device (a data-dependent op such as
+    ``nonzero``, boolean-mask indexing or ``.item()`` fails there), and nothing in them
+    indexes by a Python list or mask or builds a tensor from Python data (on a GPU, each is a
+    blocking host-to-device copy)."""
+    from archtools.nn.supernet import Supernet
+
+    sn = Supernet(9, allowed=RESTRICTED, fusions=["simple", "se"], impl=impl).train()
+    sn.set_live(sn.mask.clone())
+    sn = sn.to("meta")
+    x = torch.randn(2, 3, 32, 32, device="meta")
+    with _HostData() as mode:
+        out = sn(x)
+        out.sum().backward()
+    assert out.shape == (2, 9, 8, 8) and out.device.type == "meta"
+    assert mode.calls == []
+    assert sn.alpha.grad is not None and sn.alpha.grad.device.type == "meta"

@@ -294,15 +294,16 @@ def test_wrappers_name_the_bad_argument(what: str) -> None:
     mult, wt = torch.rand(n, c, generator=gen), torch.randn(q, c, generator=gen)
     gz2 = torch.randn(r, 2 * q, generator=gen)
     mean, inv = z.mean(0), torch.ones(c)
+    dw_w = torch.randn(c, 1, 3, 3, generator=gen)
     calls = {
         "silu_affine": lambda b: kernels.silu_affine(b(z), sc, sh),
         "silu_pool": lambda b: kernels.silu_pool(b(z), sc, sh, n),
         "proj_forward": lambda b: kernels.proj_forward(b(z), sc, sh, mult, wt, ends),
         "proj_backward": lambda b: kernels.proj_backward(z, sc, sh, b(gz2), ends, n),
-        "bn_silu_backward": lambda b: kernels.bn_silu_backward(b(gz2[:, :c]), z, sc, sh, mean,
-                                                               inv),  # fmt: skip
-        "dw_act": lambda b: kernels.dw_act(b(z), (2, 4, 4), sc, sh,
-                                           [(torch.randn(c, 1, 3, 3), 1)]),  # fmt: skip
+        "bn_silu_backward": lambda b: kernels.bn_silu_backward(
+            b(gz2[:, :c]), z, sc, sh, mean, inv
+        ),
+        "dw_act": lambda b: kernels.dw_act(b(z), (2, 4, 4), sc, sh, [(dw_w, 1)]),
     }
     names = {"proj_backward": "gz2", "bn_silu_backward": "ga"}
     for fn, call in calls.items():
@@ -315,7 +316,7 @@ def test_dw_weight_grad_checks_shapes_and_device() -> None:
     x, g = torch.randn(2, 8, 6, 6), torch.randn(2, 8, 6, 6)
     with pytest.raises(ArchtoolsError, match="dw_weight_grad: g has shape"):
         kernels.dw_weight_grad(g[:, :, :5], x, 5, 1, 2)
-    with pytest.raises(ArchtoolsError, match="dw_weight_grad: x is torch.float64"):
+    with pytest.raises(ArchtoolsError, match=r"dw_weight_grad: x is torch\.float64"):
         kernels.dw_weight_grad(g.double(), x.double(), 5, 1, 2)
     with pytest.raises(ArchtoolsError, match="dw_weight_grad: x is on device meta"):
         kernels.dw_weight_grad(g.to("meta"), x.to("meta"), 5, 1, 2)

@@ -41,11 +41,18 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from archtools.errors import ArchtoolsError
-from archtools.nn.fused.layer import CHECKPOINT_MODES, DEFAULT_CHECKPOINT, CheckpointMode, to_fast
-from archtools.nn.fused.layer import apply_live
+from archtools.nn.backend import ImplChoice, choose_impl
+from archtools.nn.fused.layer import (
+    CHECKPOINT_MODES,
+    DEFAULT_CHECKPOINT,
+    CheckpointMode,
+    apply_live,
+    to_fast,
+)
+from archtools.nn.fused.options import FusedOptions
 from archtools.nn.fusion import FusionChoice
-from archtools.nn.network import Network
 from archtools.nn.gates import Gate, get_gate
+from archtools.nn.network import Network
 from archtools.space.arch import names_from_mask
 from archtools.space.candidates import FUSION_NAMES, NUM_CANDIDATES, NUM_FUSIONS
 from archtools.space.macro import NUM_LAYERS
@@ -57,8 +64,6 @@ DEFAULT_EPS = 0.1
 """The polarized gate's initial eps (the paper)."""
 DEFAULT_TAU = 1.0
 """Gumbel-softmax temperature before the trainer sets one."""
-IMPLS: tuple[str, ...] = ("fast", "naive")
-"""Implementations of the mixed layers (same function, same parameters)."""
 
 Allowed = Iterable[str] | Sequence[Iterable[str]] | SearchSpace | None
 
@@ -82,13 +87,19 @@ class Supernet(nn.Module):
         gate: ``polarized`` (default), ``softmax`` or ``sigmoid`` (or a :class:`Gate`).
         fusions: fusion names held (default all four; not with a SearchSpace).
         alpha_init: initial value of every architecture parameter.
-        impl: ``fast`` (default: :mod:`archtools.nn.fused.layer`, the same function fused) or
-            ``naive`` (every candidate run on its own).
-        activations: what the fast layers keep for the backward pass (``lean``, the
+        impl: an :class:`~archtools.nn.backend.ImplChoice` (what the training loop passes,
+            from :func:`~archtools.nn.backend.choose_impl`), or ``auto`` (default: chosen
+            here for ``device``), ``naive`` (every candidate run on its own) or ``fused``
+            (alias ``fast``: :mod:`archtools.nn.fused`, the same function fused).
+        activations: what the fused layers keep for the backward pass (``lean``, the
             default, ``all``, ``auto`` or ``none``: :mod:`archtools.nn.fused.layer`).
+        device: the device an ``impl`` string is chosen for (default CPU); the supernet is
+            still built on the CPU (move it with ``.to``).
 
     Attributes:
         space: the (restricted) search space held.
+        choice: the :class:`~archtools.nn.backend.ImplChoice` the layers were built by.
+        impl: ``naive`` or ``fused`` (``choice.impl``).
         gate: the gate function.
         eps: the gate's current sharpness (set by the trainer).
         tau: the current Gumbel-softmax temperature (set by the trainer).
@@ -107,6 +118,7 @@ class Supernet(nn.Module):
     mask: Tensor
     live: Tensor
     fusion_mask: Tensor
+    fusion_index: Tensor
     held_index: Tensor
 
     def __init__(
@@ -116,8 +128,9 @@ class Supernet(nn.Module):
         gate: str | Gate = "polarized",
         fusions: Iterable[str | int] | None = None,
         alpha_init: float = ALPHA_INIT,
-        impl: str = "fast",
+        impl: str | ImplChoice = "auto",
         activations: str = DEFAULT_CHECKPOINT,
+        device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         self.space = _space(allowed, fusions)
@@ -127,14 +140,18 @@ class Supernet(nn.Module):
         layer_names = [names_from_mask(m) for m in self.space.allowed]
         self.layer_sizes = [len(n) for n in layer_names]
         self.net = Network(None, keypoints, layer_names)
-        if impl not in IMPLS:
-            raise ArchtoolsError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
-        self.impl = impl
-        if impl == "fast":  # same parameters and state_dict; fused forward (archtools.nn.fused.layer)
-            if activations not in CHECKPOINT_MODES:
-                modes = ", ".join(CHECKPOINT_MODES)
-                raise ArchtoolsError(f"activations must be one of {modes}, got {activations!r}")
-            to_fast(self.net, checkpoint=cast(CheckpointMode, activations))
+        if activations not in CHECKPOINT_MODES:
+            modes = ", ".join(CHECKPOINT_MODES)
+            raise ArchtoolsError(f"activations must be one of {modes}, got {activations!r}")
+        if isinstance(impl, ImplChoice):
+            self.choice = impl
+        else:
+            where = torch.device("cpu") if device is None else device
+            self.choice = choose_impl(where, requested=impl, activations=activations)
+        self.impl = self.choice.impl
+        if self.impl == "fused":  # same parameters and state_dict; fused forward
+            options = FusedOptions(native=self.choice.native)
+            to_fast(self.net, checkpoint=cast(CheckpointMode, activations), options=options)
         if len(self.space.fusions) < NUM_FUSIONS:  # hold only the allowed fusions
             self.net.fusion = FusionChoice([FUSION_NAMES[f] for f in self.space.fusions])
         mask = torch.tensor(
@@ -144,6 +161,8 @@ class Supernet(nn.Module):
         self.register_buffer("live", mask.clone(), persistent=False)
         fmask = torch.tensor([f in self.space.fusions for f in range(NUM_FUSIONS)])
         self.register_buffer("fusion_mask", fmask, persistent=False)
+        # positions of the held fusions: gathered by index, not by the mask (no host sync)
+        self.register_buffer("fusion_index", fmask.nonzero().flatten(), persistent=False)
         # (layer, candidate) positions of the held blocks, flattened in the layers' order
         self.register_buffer("held_index", mask.flatten().nonzero().flatten(), persistent=False)
         self.alpha = nn.Parameter(torch.full((NUM_LAYERS, NUM_CANDIDATES), float(alpha_init)))
@@ -216,7 +235,7 @@ class Supernet(nn.Module):
             raise ArchtoolsError(f"expected {NUM_FUSIONS} fusion weights, got {tuple(p.shape)}")
         held = self.candidate_weights().flatten()[self.held_index]
         layer_weights: list[Tensor | None] = list(torch.split(held, self.layer_sizes))
-        return self.net(x, layer_weights, p[self.fusion_mask])
+        return self.net(x, layer_weights, p.index_select(0, self.fusion_index))
 
     def extra_repr(self) -> str:
         """Gate and size of the held space."""

@@ -208,8 +208,10 @@ class SearchConfig(RunConfig):
         "budget (remove candidates until it fits), fill (then add back while it fits), none",
     )
     sync_check_every: int = Field(25, ge=1, description="DDP: compare alphas across ranks")
-    impl: Literal["fast", "naive"] = Field(
-        "fast", description="supernet layers: fast (fused, archtools.nn.fused.layer) or naive"
+    impl: Literal["auto", "naive", "fused"] = Field(
+        "auto",
+        description="supernet implementation: auto (archtools.nn.backend.choose_impl: fused "
+        "only where measured faster), naive, or fused (alias fast)",
     )
     activations: Literal["lean", "all", "auto", "none"] = Field(
         "lean",
@@ -235,6 +237,11 @@ class SearchConfig(RunConfig):
     @classmethod
     def _gate(cls, v: str) -> str:
         return gate_name(v)
+
+    @field_validator("impl", mode="before")
+    @classmethod
+    def _impl(cls, v: object) -> object:
+        return "fused" if v == "fast" else v  # the older name (archtools.nn.backend.ALIASES)
 
     @model_validator(mode="before")
     @classmethod

@@ -42,7 +42,15 @@ K = 3). What a training step keeps for its backward pass is set by ``checkpoint`
   ``checkpoint_mb``; ``"none"``: plain autograd.
 
 A recomputation leaves the batch-norm running statistics alone, so they advance exactly
-once per step, as in the naive layer. Evaluation, and steps without gradients, take the
+once per step, as in the naive layer. The code paths with native kernels are chosen by the
+layer's :class:`~archtools.nn.fused.options.FusedOptions` (``options``); the chunks and
+their forward paths are in :mod:`archtools.nn.fused.chunks`.
+
+The forward pass never waits for the device: the weights of a chunk are gathered with
+index tensors built once per set of active candidates on the layer's device (they move
+with ``.to()``), never with Python lists (each would be a blocking host-to-device copy).
+Under autocast the autograd path runs in the autocast dtype and the lean path in float32
+(:mod:`archtools.nn.fused.lean`). Evaluation, and steps without gradients, take the
 autograd path (nothing is kept).
 
 Candidates can leave the computation (:meth:`FastMixedLayer.set_active`, driven by
@@ -60,31 +68,28 @@ Example:
     >>> sorted(fast.state_dict()) == sorted(naive.state_dict())
     True
 """
-
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from typing import Literal, cast
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint as torch_checkpoint
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.blocks import InvertedBottleneck, MixedLayer, Skip
-from archtools.nn.fused.lean import BNPart, LeanExpand, LeanSpec, LeanTail, TailSpec
-from archtools.nn.fused.ops import (
-    CHANNELS_LAST,
-    batch_norm_cat,
-    conv1x1,
-    depthwise_conv,
-    from_rows,
-    seg_linear,
-    to_rows,
+from archtools.nn.fused.chunks import (
+    Block,
+    Chunk,
+    chunk_forward,
+    kernel_of,
+    lean_chunk_forward,
+    lean_ok,
+    lean_order,
 )
-from archtools.nn.ops import GhostModule, SqueezeExcite
+from archtools.nn.fused.ops import CHANNELS_LAST
+from archtools.nn.fused.options import DEFAULT_OPTIONS, FusedOptions
 from archtools.space.candidates import get_candidate
 from archtools.space.macro import LayerDef
 
@@ -114,290 +119,24 @@ one candidate allows), so the backward pass recomputes, and holds, one piece at 
 (None: never split)."""
 
 
-@dataclass(frozen=True)
-class _Ghost:
-    """Typed view of a :class:`GhostModule`'s parts."""
-
-    primary: nn.Conv2d
-    primary_bn: nn.BatchNorm2d
-    cheap: nn.Conv2d
-    cheap_bn: nn.BatchNorm2d
-    cout: int
-
-    @classmethod
-    def of(cls, g: GhostModule) -> _Ghost:
-        p, c = g.primary, g.cheap
-        return cls(_conv(p[0]), _bn(p[1]), _conv(c[0]), _bn(c[1]), g.cout)
-
-    @property
-    def width(self) -> int:
-        """Primary (= cheap) channels."""
-        return self.primary.out_channels
-
-    @property
-    def kernel(self) -> int:
-        """Cheap kernel Kg."""
-        return _k(self.cheap)
-
-
-@dataclass(frozen=True)
-class _Block:
-    """Typed view of an :class:`InvertedBottleneck`'s parts."""
-
-    g1: _Ghost
-    dw: nn.Conv2d
-    dw_bn: nn.BatchNorm2d
-    se: SqueezeExcite
-    g2: _Ghost
-    residual: bool
-
-    @classmethod
-    def of(cls, b: InvertedBottleneck) -> _Block:
-        return cls(
-            _Ghost.of(b.ghost1), _conv(b.dw[0]), _bn(b.dw[1]), b.se, _Ghost.of(b.ghost2),
-            b.residual,
-        )  # fmt: skip
-
-    @property
-    def mid(self) -> int:
-        """Expansion width."""
-        return self.dw.in_channels
-
-
-def _conv(m: nn.Module) -> nn.Conv2d:
-    return cast(nn.Conv2d, m)
-
-
-def _bn(m: nn.Module) -> nn.BatchNorm2d:
-    return cast(nn.BatchNorm2d, m)
-
-
-def _k(conv: nn.Conv2d) -> int:
-    return int(conv.kernel_size[0])
-
-
-@dataclass(frozen=True)
-class _Chunk:
-    """Inverted-bottleneck candidates of one layer sharing the depthwise kernel K."""
-
-    positions: tuple[int, ...]  # indices into the layer's blocks (canonical order)
-    blocks: tuple[_Block, ...]
-
-    def by_ghost_kernel(self) -> list[list[int]]:
-        """Chunk-local indices grouped by the Ghost cheap kernel, in first-seen order."""
-        groups: dict[int, list[int]] = {}
-        for i, b in enumerate(self.blocks):
-            groups.setdefault(b.g1.kernel, []).append(i)
-        return list(groups.values())
-
-    @property
-    def mid_total(self) -> int:
-        """Sum of the expansion widths of the chunk."""
-        return sum(b.mid for b in self.blocks)
-
-
-def _bias(conv: nn.Conv2d) -> Tensor:
-    return cast(Tensor, conv.bias)
-
-
-def _chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, training: bool, update: bool) -> Tensor:
-    """``sum_i w_i * ghost2_i(se_i(dw_i(ghost1_i(x))))`` over a chunk (no residual)."""
-    blocks = ch.blocks
-    n = x.shape[0]
-    groups = ch.by_ghost_kernel()
-    order = [i for g in groups for i in g]  # chunk-local indices, grouped by Kg
-    # 1. Ghost expansion: primary 1x1 of every candidate as one product, BN + SiLU once
-    g1 = [blocks[i].g1 for i in order]
-    z = conv1x1(x, torch.cat([g.primary.weight.flatten(1) for g in g1]))
-    prim = batch_norm_cat(z, [g.primary_bn for g in g1], training, update, act=True)
-    prims = [g.width for g in g1]
-    cheap: list[Tensor] = []
-    sizes = [sum(blocks[i].g1.width for i in g) for g in groups]
-    for grp, part in zip(groups, prim.split(sizes, dim=1), strict=True):
-        mods = [blocks[i].g1 for i in grp]
-        c = depthwise_conv(part, torch.cat([m.cheap.weight for m in mods]), 1)
-        cheap.append(batch_norm_cat(c, [m.cheap_bn for m in mods], training, update, act=True))
-    p_of = dict(zip(order, prim.split(prims, dim=1), strict=True))
-    c_of = dict(zip(order, torch.cat(cheap, dim=1).split(prims, dim=1), strict=True))
-    pieces: list[Tensor] = []
-    for i, b in enumerate(blocks):
-        extra = b.g1.cout - b.g1.width
-        pieces += [p_of[i], c_of[i] if extra == b.g1.width else c_of[i][:, :extra]]
-    expanded = torch.cat(pieces, dim=1)
-    # 2. main depthwise KxK over the concatenated expansions, BN + SiLU once
-    stride = int(blocks[0].dw.stride[0])
-    dw = depthwise_conv(expanded, torch.cat([b.dw.weight for b in blocks]), stride)
-    d = batch_norm_cat(dw, [b.dw_bn for b in blocks], training, update, act=True)
-    ho, wo = d.shape[-2:]
-    # 3. Squeeze-Excite, per candidate segment
-    mids = [b.mid for b in blocks]
-    pooled = F.adaptive_avg_pool2d(d, 1).flatten(1)
-    se = [b.se for b in blocks]
-    hid = seg_linear(pooled, mids, [s.reduce.weight for s in se])
-    hid = F.silu(hid + torch.cat([_bias(s.reduce) for s in se]))
-    red = [s.reduce.out_channels for s in se]
-    exc = seg_linear(hid, red, [s.expand.weight for s in se])
-    exc = torch.sigmoid(exc + torch.cat([_bias(s.expand) for s in se]))
-    excited = d * exc[:, :, None, None]
-    # 4. Ghost projection: one GEMM per candidate on its segment, then the shared tail
-    g2 = [b.g2 for b in blocks]
-    z2 = seg_linear(to_rows(excited), mids, [g.primary.weight for g in g2])
-    return _chunk_tail(ch, from_rows(z2, n, ho, wo), w, training, update)
-
-
-def _chunk_tail(ch: _Chunk, z2: Tensor, w: Tensor, training: bool, update: bool) -> Tensor:
-    """Ghost projection after its 1x1 (``z2``: N, m q, Ho, Wo): BN, cheap conv, weighted sum."""
-    blocks = ch.blocks
-    groups = ch.by_ghost_kernel()
-    n, _, ho, wo = z2.shape
-    g2 = [b.g2 for b in blocks]
-    p2 = batch_norm_cat(z2, [g.primary_bn for g in g2], training, update)
-    q = g2[0].width
-    p2_of = p2.split([q] * len(blocks), dim=1)
-    c2_of: list[Tensor] = list(p2_of)  # replaced below, group by group
-    for grp in groups:
-        inp = torch.cat([p2_of[i] for i in grp], dim=1) if len(grp) > 1 else p2_of[grp[0]]
-        mods = [g2[i] for i in grp]
-        c2 = depthwise_conv(inp, torch.cat([m.cheap.weight for m in mods]), 1)
-        c2 = batch_norm_cat(c2, [m.cheap_bn for m in mods], training, update)
-        for i, t in zip(grp, c2.split([q] * len(grp), dim=1), strict=True):
-            c2_of[i] = t
-    # 5. weighted sum over the chunk: one contraction per Ghost half
-    m = len(blocks)
-    ysum = [
-        torch.einsum("nhwmc,m->nchw", t.permute(0, 2, 3, 1).reshape(n, ho, wo, m, q), w)
-        for t in (p2, torch.cat(c2_of, dim=1))
-    ]
-    return torch.cat([ysum[0], ysum[1][:, : g2[0].cout - q]], dim=1)
-
-
-def _runs(kernels: Sequence[int], widths: Sequence[int]) -> tuple[tuple[int, int], ...]:
-    """``(end channel, kernel)`` of the consecutive runs of equal kernels over side-by-side
-    channel ranges of ``widths``.
-
-    Example:
-        >>> _runs([3, 3, 5, 3], [2, 4, 2, 1])
-        ((6, 3), (8, 5), (9, 3))
-    """
-    runs: list[tuple[int, int]] = []
-    end = 0
-    for k, wd in zip(kernels, widths, strict=True):
-        end += wd
-        if runs and runs[-1][1] == k:
-            runs[-1] = (end, k)
-        else:
-            runs.append((end, k))
-    return tuple(runs)
-
-
-def _lean_ok(ch: _Chunk) -> bool:
-    """Whether :class:`~archtools.nn.fused.lean.LeanExpand` covers the chunk (even widths)."""
-    return all(b.g1.cout == 2 * b.g1.width and b.g2.cout == 2 * b.g2.width for b in ch.blocks)
-
-
-def _lean_chunk_forward(ch: _Chunk, x: Tensor, w: Tensor, recompute: bool = False) -> Tensor:
-    """:func:`_chunk_forward` in training, through the lean hand-written backward.
-
-    The candidates are taken in the order of their depthwise kernel, then of their Ghost
-    cheap kernel, so that each kernel is one channel range (or a few) of the zero-padded
-    convs; a merged chunk (:attr:`FastMixedLayer.merge_px`) holds several depthwise
-    kernels. ``recompute``: keep only the chunk's input; the backward recomputes the
-    convolutions from it.
-    """
-    order = sorted(
-        range(len(ch.blocks)), key=lambda i: (_k(ch.blocks[i].dw), ch.blocks[i].g1.kernel)
-    )
-    if order != list(range(len(ch.blocks))):
-        ch = _Chunk(tuple(ch.positions[i] for i in order), tuple(ch.blocks[i] for i in order))
-        w = w[order]
-    blocks = ch.blocks
-    widths = [b.g1.width for b in blocks]
-    gk = max(b.g1.kernel for b in blocks)
-    kmax = max(_k(b.dw) for b in blocks)
-
-    def cat(ts: list[Tensor]) -> Tensor:
-        return torch.cat(ts) if len(ts) > 1 else ts[0]
-
-    def pad(wt: Tensor, to: int = gk) -> Tensor:
-        d = (to - wt.shape[-1]) // 2
-        return F.pad(wt, [d, d, d, d]) if d else wt
-
-    bn1 = [b.g1.primary_bn for b in blocks]
-    bnc = [b.g1.cheap_bn for b in blocks]
-    bnd = [b.dw_bn for b in blocks]
-    params: list[Tensor] = [
-        cat([b.weight for b in bn1]), cat([b.bias for b in bn1]),
-        cat([pad(b.g1.cheap.weight) for b in blocks]),
-        cat([b.weight for b in bnc]), cat([b.bias for b in bnc]),
-        cat([pad(b.dw.weight[:wi], kmax) for b, wi in zip(blocks, widths, strict=True)]),
-        cat([pad(b.dw.weight[wi:], kmax) for b, wi in zip(blocks, widths, strict=True)]),
-        cat([b.weight[:wi] for b, wi in zip(bnd, widths, strict=True)]),
-        cat([b.bias[:wi] for b, wi in zip(bnd, widths, strict=True)]),
-        cat([b.weight[wi:] for b, wi in zip(bnd, widths, strict=True)]),
-        cat([b.bias[wi:] for b, wi in zip(bnd, widths, strict=True)]),
-    ]  # fmt: skip
-    for b in blocks:
-        se = b.se
-        params += [
-            se.reduce.weight.flatten(1), _bias(se.reduce), se.expand.weight.flatten(1),
-            _bias(se.expand), b.g2.primary.weight.flatten(1),
-        ]  # fmt: skip
-    spec = LeanSpec(
-        widths=tuple(widths),
-        reduced=tuple(b.se.reduce.out_channels for b in blocks),
-        q=blocks[0].g2.width,
-        kernel=kmax,
-        main_groups=_runs([_k(b.dw) for b in blocks], widths),
-        cheap_kernel=gk,
-        cheap_groups=_runs([b.g1.kernel for b in blocks], widths),
-        stride=int(blocks[0].dw.stride[0]),
-        eps=float(blocks[0].dw_bn.eps),
-        groups=(
-            tuple(BNPart(b, 0, wi) for b, wi in zip(bn1, widths, strict=True)),
-            tuple(BNPart(b, 0, wi) for b, wi in zip(bnc, widths, strict=True)),
-            tuple(BNPart(b, 0, wi) for b, wi in zip(bnd, widths, strict=True)),
-            tuple(BNPart(b, wi, 2 * wi) for b, wi in zip(bnd, widths, strict=True)),
-        ),
-        recompute=recompute,
-    )
-    w1 = torch.cat([b.g1.primary.weight.flatten(1) for b in blocks])
-    z2 = cast(Tensor, LeanExpand.apply(spec, x, w1, *params))
-    q = spec.q
-    g2 = [b.g2 for b in blocks]
-    tail = TailSpec(
-        q=q,
-        cheap_kernel=gk,
-        cheap_groups=_runs([g.kernel for g in g2], [q] * len(g2)),
-        eps=float(g2[0].primary_bn.eps),
-        groups=(
-            tuple(BNPart(g.primary_bn, 0, q) for g in g2),
-            tuple(BNPart(g.cheap_bn, 0, q) for g in g2),
-        ),
-    )
-    tail_params = [
-        cat([g.primary_bn.weight for g in g2]), cat([g.primary_bn.bias for g in g2]),
-        cat([pad(g.cheap.weight) for g in g2]),
-        cat([g.cheap_bn.weight for g in g2]), cat([g.cheap_bn.bias for g in g2]),
-    ]  # fmt: skip
-    return cast(Tensor, LeanTail.apply(tail, z2, w, *tail_params))
-
-
 class FastMixedLayer(MixedLayer):
     """A :class:`MixedLayer` with a fused, lean forward (same function, same parameters).
 
     Args:
         layer: the layer.
         names: candidate names (or indices) held.
-        checkpoint: ``all`` (every chunk), ``auto`` (chunks whose expanded tensor exceeds
-            ``checkpoint_mb``) or ``none``.
-        checkpoint_mb: threshold of ``auto`` in MiB.
+        checkpoint: ``lean``, ``all`` (every chunk), ``auto`` (chunks whose expanded tensor
+            exceeds ``checkpoint_mb``) or ``none``.
+        checkpoint_mb: threshold of ``auto`` (and of ``lean``'s recomputation) in MiB.
         split_mb: under ``all`` and ``auto``, checkpointed chunks above this many MiB of
             expansion run in pieces.
+        options: the code paths with native kernels (:class:`FusedOptions`).
 
     Attributes:
         active: one bool per held block (canonical order); False = left the computation.
         checkpoint: the checkpointing mode.
         checkpoint_mb: the ``auto`` threshold.
+        options: the :class:`FusedOptions` every op of the layer is given.
         merge_px: lean CPU training steps run the layer as one chunk when its input has at
             most this many pixels (default :data:`MERGE_PX`; 0: never).
         keep_largest: under ``lean``, chunks of this many of the largest depthwise kernels
@@ -412,11 +151,14 @@ class FastMixedLayer(MixedLayer):
         checkpoint: CheckpointMode = DEFAULT_CHECKPOINT,
         checkpoint_mb: float = DEFAULT_CHECKPOINT_MB,
         split_mb: float | None = DEFAULT_SPLIT_MB,
+        options: FusedOptions = DEFAULT_OPTIONS,
     ) -> None:
         super().__init__(layer, names)
-        self._setup(checkpoint, checkpoint_mb, split_mb)
+        self._setup(checkpoint, checkpoint_mb, split_mb, options)
 
-    def _setup(self, checkpoint: str, checkpoint_mb: float, split_mb: float | None) -> None:
+    def _setup(
+        self, checkpoint: str, checkpoint_mb: float, split_mb: float | None, options: FusedOptions
+    ) -> None:
         if checkpoint not in CHECKPOINT_MODES:
             raise ArchtoolsError(
                 f"checkpoint must be one of {', '.join(CHECKPOINT_MODES)}, got {checkpoint!r}",
@@ -425,11 +167,11 @@ class FastMixedLayer(MixedLayer):
         self.checkpoint = checkpoint
         self.checkpoint_mb = float(checkpoint_mb)
         self.split_mb = None if split_mb is None else float(split_mb)
+        self.options = options
         self.merge_px = MERGE_PX
         self.keep_largest = KEEP_LARGEST
         self.active: list[bool] = [True] * len(self.blocks)
-        self._chunks: list[_Chunk] | None = None
-        self._merged: list[_Chunk] | None = None
+        self._rebuild()
 
     @classmethod
     def from_mixed(
@@ -438,6 +180,7 @@ class FastMixedLayer(MixedLayer):
         checkpoint: CheckpointMode = DEFAULT_CHECKPOINT,
         checkpoint_mb: float = DEFAULT_CHECKPOINT_MB,
         split_mb: float | None = DEFAULT_SPLIT_MB,
+        options: FusedOptions = DEFAULT_OPTIONS,
     ) -> FastMixedLayer:
         """A fast layer sharing ``mixed``'s blocks (the same parameter tensors, no copy)."""
         fast = cls.__new__(cls)
@@ -445,7 +188,7 @@ class FastMixedLayer(MixedLayer):
         fast.layer = mixed.layer
         fast.blocks = mixed.blocks
         fast.train(mixed.training)
-        fast._setup(checkpoint, checkpoint_mb, split_mb)
+        fast._setup(checkpoint, checkpoint_mb, split_mb, options)
         return fast
 
     def set_active(self, active: Sequence[bool]) -> None:
@@ -458,40 +201,75 @@ class FastMixedLayer(MixedLayer):
             raise ArchtoolsError("a layer needs at least one active candidate", where=where)
         if flags != self.active:
             self.active = flags
-            self._chunks = self._merged = None
+            self._rebuild()
 
-    def chunks(self) -> list[_Chunk]:
+    def _rebuild(self) -> None:
+        """The chunks of the active blocks, their lean orders, and the index tensor of them.
+
+        Every set of positions a forward pass gathers weights for (each chunk, the merged
+        chunk, their lean orders, the residual candidates) is one slice of ``_index``, a
+        long tensor on the layer's device (moved by :meth:`_apply`).
+        """
+        by_k: dict[int, list[tuple[int, InvertedBottleneck]]] = {}
+        for j, (name, blk) in enumerate(self.blocks.items()):
+            cand = get_candidate(name)
+            if self.active[j] and not cand.is_skip and isinstance(blk, InvertedBottleneck):
+                by_k.setdefault(cast(int, cand.kernel), []).append((j, blk))
+        self._chunks = [
+            Chunk(tuple(j for j, _ in v), tuple(Block.of(b) for _, b in v)) for v in by_k.values()
+        ]
+        chunks = self._chunks
+        self._merged = (
+            Chunk(
+                tuple(j for ch in chunks for j in ch.positions),
+                tuple(b for ch in chunks for b in ch.blocks),
+            )
+            if len(chunks) >= 2
+            else None
+        )
+        every = [*chunks, *([self._merged] if self._merged is not None else [])]
+        self._lean = {ch.positions: lean_order(ch) for ch in every}
+        self._residual = tuple(j for ch in chunks if ch.blocks[0].residual for j in ch.positions)
+        sets = {ch.positions for ch in every} | {ch.positions for ch in self._lean.values()}
+        sets.add(self._residual)
+        flat: list[int] = []
+        self._slices: dict[tuple[int, ...], slice] = {}
+        for pos in sorted(sets):
+            self._slices[pos] = slice(len(flat), len(flat) + len(pos))
+            flat += pos
+        old = getattr(self, "_index", None)
+        device = old.device if isinstance(old, Tensor) else _device_of(self)
+        self._index = torch.tensor(flat, dtype=torch.long, device=device)
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> FastMixedLayer:
+        """``nn.Module._apply`` (``.to()``, ``.cuda()``, ...), moving ``_index`` along."""
+        super()._apply(fn, recurse)
+        self._index = fn(self._index)
+        return self
+
+    def _take(self, weights: Tensor, positions: tuple[int, ...]) -> Tensor:
+        """``weights[positions]`` by an index tensor on the device (no host round trip)."""
+        idx = self._index[self._slices[positions]]
+        if idx.device != weights.device:  # a layer not moved with its weights: copy once
+            self._index = self._index.to(weights.device)
+            idx = self._index[self._slices[positions]]
+        return weights.index_select(0, idx)
+
+    def chunks(self) -> list[Chunk]:
         """The active inverted-bottleneck candidates grouped by depthwise kernel K."""
-        if self._chunks is None:
-            by_k: dict[int, list[tuple[int, InvertedBottleneck]]] = {}
-            for j, (name, blk) in enumerate(self.blocks.items()):
-                cand = get_candidate(name)
-                if self.active[j] and not cand.is_skip and isinstance(blk, InvertedBottleneck):
-                    by_k.setdefault(cast(int, cand.kernel), []).append((j, blk))
-            self._chunks = [
-                _Chunk(tuple(j for j, _ in v), tuple(_Block.of(b) for _, b in v))
-                for v in by_k.values()
-            ]
         return self._chunks
 
-    def _chunks_for(self, x: Tensor) -> list[_Chunk]:
+    def _chunks_for(self, x: Tensor) -> list[Chunk]:
         """:meth:`chunks`, or all of them as one where the lean step merges them."""
         chunks = self.chunks()
         if (
-            len(chunks) < 2
+            self._merged is None
             or x.shape[-2] * x.shape[-1] > self.merge_px
             or not self._lean_step(x)
-            or not all(_lean_ok(ch) for ch in chunks)
+            or not all(lean_ok(ch) for ch in chunks)
         ):
             return chunks
-        if self._merged is None:
-            self._merged = [
-                _Chunk(
-                    tuple(j for ch in chunks for j in ch.positions),
-                    tuple(b for ch in chunks for b in ch.blocks),
-                )
-            ]
-        return self._merged
+        return [self._merged]
 
     def _lean_step(self, x: Tensor) -> bool:
         """Whether ``x`` takes the lean path (a CPU training step with gradients)."""
@@ -507,17 +285,17 @@ class FastMixedLayer(MixedLayer):
     def _mib(mids: int, x: Tensor) -> float:
         return x.shape[0] * mids * x.shape[-2] * x.shape[-1] * x.element_size() / 2**20
 
-    def _wants_checkpoint(self, ch: _Chunk, x: Tensor) -> bool:
+    def _wants_checkpoint(self, ch: Chunk, x: Tensor) -> bool:
         if self.checkpoint == "none" or not torch.is_grad_enabled():
             return False
         if self.checkpoint == "all":
             return True
         return self._mib(ch.mid_total, x) > self.checkpoint_mb
 
-    def _pieces(self, ch: _Chunk, x: Tensor) -> list[tuple[list[int], _Chunk]]:
-        """``ch`` cut into consecutive pieces under ``split_mb`` (chunk-local indices, piece)."""
+    def _pieces(self, ch: Chunk, x: Tensor) -> list[tuple[slice, Chunk]]:
+        """``ch`` cut into consecutive pieces under ``split_mb`` (chunk-local range, piece)."""
         if self.split_mb is None or self._mib(ch.mid_total, x) <= self.split_mb:
-            return [(list(range(len(ch.blocks))), ch)]
+            return [(slice(0, len(ch.blocks)), ch)]
         groups: list[list[int]] = [[]]
         for i, b in enumerate(ch.blocks):
             size = sum(ch.blocks[j].mid for j in groups[-1]) + b.mid
@@ -525,43 +303,50 @@ class FastMixedLayer(MixedLayer):
                 groups.append([])
             groups[-1].append(i)
         return [
-            (g, _Chunk(tuple(ch.positions[i] for i in g), tuple(ch.blocks[i] for i in g)))
+            (
+                slice(g[0], g[-1] + 1),
+                Chunk(tuple(ch.positions[i] for i in g), tuple(ch.blocks[i] for i in g)),
+            )
             for g in groups
         ]
 
-    def _run_chunk(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
+    def _run_chunk(self, ch: Chunk, x: Tensor, weights: Tensor) -> Tensor:
+        opts = self.options
         if self.checkpoint == "lean":
             if not (self.training and torch.is_grad_enabled()):
-                return _chunk_forward(ch, x, w, self.training, True)
-            if not (self._lean_step(x) and _lean_ok(ch)):  # elsewhere "lean" trains as "all"
-                return self._run_pieces(ch, x, w)
+                return chunk_forward(ch, x, self._take(weights, ch.positions), self.training,
+                                     True, opts)  # fmt: skip
+            if not (self._lean_step(x) and lean_ok(ch)):  # elsewhere "lean" trains as "all"
+                return self._run_pieces(ch, x, self._take(weights, ch.positions))
             big = self._mib(ch.mid_total, x) > self.checkpoint_mb
-            return _lean_chunk_forward(ch, x, w, big and not self._keeps(ch))
+            lean = self._lean[ch.positions]
+            w = self._take(weights, lean.positions)
+            return lean_chunk_forward(lean, x, w, big and not self._keeps(ch), opts)
+        w = self._take(weights, ch.positions)
         if not self._wants_checkpoint(ch, x):
-            return _chunk_forward(ch, x, w, self.training, True)
+            return chunk_forward(ch, x, w, self.training, True, opts)
         return self._run_pieces(ch, x, w)
 
-    def _keeps(self, ch: _Chunk) -> bool:
+    def _keeps(self, ch: Chunk) -> bool:
         """Whether ``ch`` is one of the :attr:`keep_largest` chunks of the largest kernels."""
-        kernels = sorted({_k(c.blocks[0].dw) for c in self.chunks()}, reverse=True)
-        return _k(ch.blocks[0].dw) in kernels[: self.keep_largest]
+        kernels = sorted({kernel_of(c.blocks[0].dw) for c in self.chunks()}, reverse=True)
+        return kernel_of(ch.blocks[0].dw) in kernels[: self.keep_largest]
 
-    def _run_pieces(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
+    def _run_pieces(self, ch: Chunk, x: Tensor, w: Tensor) -> Tensor:
         out: Tensor | None = None
         for local, piece in self._pieces(ch, x):
-            wp = w[local] if len(local) < len(ch.blocks) else w
-            y = self._checkpointed(piece, x, wp)
+            y = self._checkpointed(piece, x, w[local])
             out = y if out is None else out + y
         assert out is not None
         return out
 
-    def _checkpointed(self, ch: _Chunk, x: Tensor, w: Tensor) -> Tensor:
-        training = self.training
+    def _checkpointed(self, ch: Chunk, x: Tensor, w: Tensor) -> Tensor:
+        training, opts = self.training, self.options
         calls = [0]
 
         def run(xx: Tensor, ww: Tensor) -> Tensor:
             calls[0] += 1  # the first call is the forward; later ones recompute it
-            return _chunk_forward(ch, xx, ww, training, calls[0] == 1)
+            return chunk_forward(ch, xx, ww, training, calls[0] == 1, opts)
 
         out = torch_checkpoint(run, x, w, use_reentrant=False, preserve_rng_state=False)
         return cast(Tensor, out)
@@ -579,16 +364,12 @@ class FastMixedLayer(MixedLayer):
         if x.device.type == "cpu":
             x = x.contiguous(memory_format=CHANNELS_LAST)
         out: Tensor | None = None
-        residual: list[int] = []
         for ch in self._chunks_for(x):
-            w = weights[list(ch.positions)]
-            y = self._run_chunk(ch, x, w)
+            y = self._run_chunk(ch, x, weights)
             out = y if out is None else out + y
-            if ch.blocks[0].residual:
-                residual += ch.positions
-        if residual:
+        if self._residual:
             assert out is not None
-            out = out + weights[residual].sum() * x
+            out = out + self._take(weights, self._residual).sum() * x
         for j, blk in enumerate(self.blocks.values()):
             if self.active[j] and isinstance(blk, Skip):
                 term = weights[j] * blk(x)
@@ -598,11 +379,19 @@ class FastMixedLayer(MixedLayer):
         return out
 
 
+def _device_of(module: nn.Module) -> torch.device:
+    """The device of ``module``'s first parameter (CPU for a module without any)."""
+    for p in module.parameters():
+        return p.device
+    return torch.device("cpu")
+
+
 def to_fast(
     net: nn.Module,
     checkpoint: CheckpointMode = DEFAULT_CHECKPOINT,
     checkpoint_mb: float = DEFAULT_CHECKPOINT_MB,
     split_mb: float | None = DEFAULT_SPLIT_MB,
+    options: FusedOptions = DEFAULT_OPTIONS,
 ) -> nn.Module:
     """Swap every :class:`MixedLayer` in ``net.layers`` for a :class:`FastMixedLayer` in place.
 
@@ -618,7 +407,9 @@ def to_fast(
     layers = cast(nn.ModuleList, net.layers)
     for i, layer in enumerate(layers):
         if isinstance(layer, MixedLayer) and not isinstance(layer, FastMixedLayer):
-            layers[i] = FastMixedLayer.from_mixed(layer, checkpoint, checkpoint_mb, split_mb)
+            layers[i] = FastMixedLayer.from_mixed(
+                layer, checkpoint, checkpoint_mb, split_mb, options
+            )
     return net
 
 

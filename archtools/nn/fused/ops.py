@@ -14,6 +14,11 @@ own parameters (concatenated on the fly, so gradients flow back to them):
 - :func:`seg_linear`: block-diagonal linear map (one weight per channel segment) without
   building the block-diagonal matrix.
 
+Under autocast (AMP) the two hand-written autograd functions run in the autocast dtype:
+their wrappers cast the inputs to it (:func:`amp_dtype`) and call them with autocast off,
+so forward and backward see one dtype (the weights' gradients are cast back by autograd),
+as autocast's own ``conv2d`` and ``linear`` would compute them.
+
 Example:
     >>> import torch
     >>> from torch import nn
@@ -141,12 +146,30 @@ def batch_norm_cat(
     return F.silu(y) if act else y
 
 
-def depthwise_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tensor:
+def amp_dtype(x: Tensor) -> torch.dtype | None:
+    """The autocast dtype for ``x``'s device where autocast is on there, else None.
+
+    Example:
+        >>> with torch.autocast("cpu", dtype=torch.bfloat16):
+        ...     amp_dtype(torch.zeros(1))
+        torch.bfloat16
+        >>> amp_dtype(torch.zeros(1)) is None
+        True
+    """
+    kind = x.device.type
+    if kind not in ("cpu", "cuda", "xpu", "mps") or not torch.is_autocast_enabled(kind):
+        return None
+    return torch.get_autocast_dtype(kind)
+
+
+def depthwise_weight_grad(
+    g: Tensor, x: Tensor, k: int, s: int, p: int, native: bool = True
+) -> Tensor:
     """Weight gradient (C, 1, k, k) of a depthwise conv (stride s, pad p) on CPU.
 
     K <= 3: oneDNN's depthwise kernel. K > 3: the native kernel (:mod:`archtools.nn.fused.kernels`)
-    for float32 where it is available, else oneDNN's depthwise kernel in column strips of
-    width <= 3 (its generic path for wide kernels is slow).
+    for float32 where it is available and ``native`` allows it, else oneDNN's depthwise
+    kernel in column strips of width <= 3 (its generic path for wide kernels is slow).
 
     Example:
         >>> x, g = torch.randn(1, 4, 6, 6), torch.randn(1, 4, 6, 6)
@@ -154,7 +177,7 @@ def depthwise_weight_grad(g: Tensor, x: Tensor, k: int, s: int, p: int) -> Tenso
         torch.Size([4, 1, 5, 5])
     """
     c = x.shape[1]
-    if k > STRIP and x.dtype == torch.float32 and kernels.available():
+    if native and k > STRIP and x.dtype == torch.float32 and kernels.available():
         return kernels.dw_weight_grad(g, x, k, s, p)
     conv_bw = torch.ops.aten.convolution_backward
     mask = [False, True, False]
@@ -178,14 +201,14 @@ class _DepthwiseConv(torch.autograd.Function):
     """Depthwise conv (no bias, pad k//2) with the strip weight gradient (CPU)."""
 
     @staticmethod
-    def forward(ctx: Any, x: Tensor, weight: Tensor, stride: int) -> Tensor:
+    def forward(ctx: Any, x: Tensor, weight: Tensor, stride: int, native: bool) -> Tensor:
         pad = weight.shape[-1] // 2
         ctx.save_for_backward(x, weight)
-        ctx.stride, ctx.pad = stride, pad
+        ctx.stride, ctx.pad, ctx.native = stride, pad, native
         return F.conv2d(x, weight, None, stride, pad, 1, x.shape[1])
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
         x, weight = ctx.saved_tensors
         s, p, c = ctx.stride, ctx.pad, x.shape[1]
         grad = grad.contiguous(memory_format=CHANNELS_LAST)
@@ -196,24 +219,31 @@ class _DepthwiseConv(torch.autograd.Function):
                 [True, False, False],
             )[0]  # fmt: skip
         if ctx.needs_input_grad[1]:
-            gw = depthwise_weight_grad(grad, x, weight.shape[-1], s, p)
-        return gx, gw, None
+            gw = depthwise_weight_grad(grad, x, weight.shape[-1], s, p, ctx.native)
+        return gx, gw, None, None
 
 
-def depthwise_conv(x: Tensor, weight: Tensor, stride: int) -> Tensor:
+def depthwise_conv(x: Tensor, weight: Tensor, stride: int, native: bool = True) -> Tensor:
     """Depthwise ``k x k`` conv, pad ``k // 2``, no bias, as ``ConvBNAct``'s conv computes it.
 
     Args:
         x: (N, C, H, W).
         weight: (C, 1, k, k).
         stride: stride.
+        native: the native weight gradient may run (:func:`depthwise_weight_grad`).
 
     Returns:
-        (N, C, H', W'), channels-last on CPU.
+        (N, C, H', W'), channels-last on CPU; in the autocast dtype under autocast.
     """
     if x.device.type != "cpu":
         return F.conv2d(x, weight, None, stride, weight.shape[-1] // 2, 1, x.shape[1])
-    out: Tensor = _DepthwiseConv.apply(x.contiguous(memory_format=CHANNELS_LAST), weight, stride)
+    dt = amp_dtype(x)
+    if dt is not None:
+        x, weight = x.to(dt), weight.to(dt)
+    with torch.autocast("cpu", enabled=False):
+        out: Tensor = _DepthwiseConv.apply(
+            x.contiguous(memory_format=CHANNELS_LAST), weight, stride, native
+        )
     return out
 
 
@@ -266,5 +296,11 @@ def seg_linear(x: Tensor, sizes: list[int], weights: Sequence[Tensor]) -> Tensor
                 [2., 3., 3.],
                 [2., 3., 3.]])
     """
-    out: Tensor = _SegLinear.apply(x, list(sizes), *[w.flatten(1) for w in weights])
+    ws = [w.flatten(1) for w in weights]
+    dt = amp_dtype(x)
+    if dt is None:
+        out: Tensor = _SegLinear.apply(x, list(sizes), *ws)
+        return out
+    with torch.autocast(x.device.type, enabled=False):
+        out = _SegLinear.apply(x.to(dt), list(sizes), *[w.to(dt) for w in ws])
     return out
