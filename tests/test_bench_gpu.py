@@ -35,7 +35,7 @@ def test_dry_run_every_part(tmp_path: Path) -> None:
     res = json.loads(proc.stdout)
     assert res["dry_run"] is True and res["size"] == gpu.DRY.size
     impls = {r["impl"] for r in res["steps"]}
-    assert impls == {"naive", gpu.default_impl()}
+    assert impls == {"naive", "fused"} and res["default_choice"]["impl"] in impls
     for r in res["steps"]:
         assert r["error"] is None and r["step_s"] > 0 and len(r["steps_s"]) == 1
         assert (r["estimate_bytes"] is None) == (r["impl"] != "naive")

@@ -14,7 +14,7 @@ from archtools.bench import supernet as sb
 
 @pytest.mark.slow
 def test_step_bench_children_in_turn(tmp_path: Path) -> None:
-    variants = (("naive", "off"), ("fast", "off"), ("fast", "bf16"))
+    variants = (("naive", "off"), ("fused", "off"), ("fused", "bf16"))
     extra = {"candidates": ["k3_e1_g3", "skip"]}  # a small space: seconds, not minutes
     res = bs.run_step_bench(
         sizes=(32,), steps=2, warmup=0, threads=1, variants=variants, batch=2, extra=extra
@@ -29,12 +29,12 @@ def test_step_bench_children_in_turn(tmp_path: Path) -> None:
     assert set(res["speedups"]) == {"32-off"}
     off = {r["impl"]: r for r in rows if r["amp"] == "off"}
     assert res["speedups"]["32-off"]["speedup"] == pytest.approx(
-        off["naive"]["step_s"] / off["fast"]["step_s"]
+        off["naive"]["step_s"] / off["fused"]["step_s"]
     )
     out = tmp_path / "r.md"
     bs.write_search_report(None, out, res)
     text = out.read_text()
-    assert "| 32x32 | fast | bf16 |" in text and "AVX2" in text
+    assert "| 32x32 | fused | bf16 |" in text and "AVX2" in text
 
 
 def test_bench_search_bad_part(tmp_path: Path) -> None:

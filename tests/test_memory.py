@@ -108,12 +108,16 @@ def test_naive_supernet_on_meta(h: int, w: int, n: int) -> None:
     assert est.param_count == sum(p.numel() for p in sn.parameters())
 
 
-@pytest.mark.slow
 def test_naive_supernet_on_cpu_float32_and_bf16() -> None:
-    sn, step = _supernet_step("cpu", 32, 32, 2)
+    """Real tensors and real autocast; three candidates per layer (bf16 convs are slow here)."""
+    keep = ["k3_e1_g3", "k5_e3_g5", "skip"]
+    sn = Supernet(K, allowed=keep, impl="naive").train()
+    x = torch.randn(2, 3, 32, 32)
+    allowed = [mask_from_names(keep)] * 16
     for amp, dtype in (("off", None), ("bf16", torch.bfloat16)):
-        got = measured(sn, step, dtype)
-        _compare(training_memory(32, 32, 2, amp=amp).part_bytes(), got, parts=True)
+        got = measured(sn, lambda: sn(x), dtype)
+        est = training_memory(32, 32, 2, amp=amp, allowed=allowed)
+        _compare(est.part_bytes(), got, parts=True)
 
 
 def test_restricted_supernet_on_meta() -> None:

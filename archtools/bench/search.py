@@ -14,7 +14,7 @@ supernet's *expected* FLOPs: at the start of a search (every gate g(1) = 0.909, 
 uniform) and at its end (the default budget, 40 % of the supernet).
 
 The implementations (:func:`run_step_bench`): the whole search step of ``archtools search``
-(weights step + architecture step, traces written), ``impl: naive`` against ``impl: fast``, in
+(weights step + architecture step, traces written), ``impl: naive`` against ``impl: fused``, in
 float32 and under bf16 autocast (``amp: bf16``), at 64 x 64 and 128 x 128, batch 8. The four
 children of a size take their steps in turn (one step each, then the next round:
 :func:`archtools.bench.supernet._run_paced`), so a drift of the shared machine reaches all
@@ -46,7 +46,7 @@ from archtools.io import atomic_write_text
 SIZES = (64, 128)
 BATCH = 8
 KINDS = ("supernet", "discrete-start", "discrete-budget")
-STEP_VARIANTS = (("naive", "off"), ("fast", "off"), ("naive", "bf16"), ("fast", "bf16"))
+STEP_VARIANTS = (("naive", "off"), ("fused", "off"), ("naive", "bf16"), ("fused", "bf16"))
 """(impl, amp) of the children of :func:`run_step_bench`."""
 
 
@@ -251,10 +251,10 @@ def run_step_bench(
     for size in sizes:
         for amp in dict.fromkeys(a for _, a in variants):
             by = {r["impl"]: r for r in rows if r["size"] == size and r["amp"] == amp}
-            if {"naive", "fast"} <= set(by) and by["naive"]["step_s"] and by["fast"]["step_s"]:
-                pairs = zip(by["naive"]["steps_s"], by["fast"]["steps_s"], strict=False)
+            if {"naive", "fused"} <= set(by) and by["naive"]["step_s"] and by["fused"]["step_s"]:
+                pairs = zip(by["naive"]["steps_s"], by["fused"]["steps_s"], strict=False)
                 ratios[f"{size}-{amp}"] = {
-                    "speedup": by["naive"]["step_s"] / by["fast"]["step_s"],
+                    "speedup": by["naive"]["step_s"] / by["fused"]["step_s"],
                     "speedup_pairs": statistics.median(a / b for a, b in pairs),
                 }
     return {"rows": rows, "speedups": ratios, "steps": steps, "warmup": warmup, "batch": batch,
@@ -286,7 +286,7 @@ def step_report_lines(res: dict[str, Any]) -> list[str]:
     for key, v in res["speedups"].items():
         size, amp = key.split("-")
         lines.append(
-            f"- {size}x{size}, amp {amp}: naive / fast **{v['speedup']:.2f}** (median "
+            f"- {size}x{size}, amp {amp}: naive / fused **{v['speedup']:.2f}** (median "
             f"ratio of the steps taken one after the other: {v['speedup_pairs']:.2f})"
         )
     lines.append("")
