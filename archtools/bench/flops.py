@@ -142,7 +142,7 @@ def write_flops_report(res: dict[str, Any], path: str | os.PathLike[str]) -> Non
         "|---|---|---|---|---|",
         *("| " + " | ".join(r) + " |" for r in rows),
         "",
-        "Times are medians of several runs (the fvcore trace runs once: it takes seconds).",
+        "Times are medians of several runs (the fvcore trace runs once).",
         "Both sides compute the same integers (`tests/test_verify.py` checks every figure).",
         "",
     ]
