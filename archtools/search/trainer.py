@@ -22,11 +22,16 @@ at every checkpoint the alphas are compared across ranks (a difference stops the
 rank 0 alone writes the run directory.
 
 The trace values of a step stay on the device; every ``log_every`` steps they are copied off
-it at once and written (:mod:`archtools.search.trace`). Run directory: ``config.yaml``
+it at once and written (:mod:`archtools.search.trace`). The spec is not rebuilt every step:
+the ``active`` column counts, on the device, the candidates the threshold rule of
+:mod:`archtools.search.discretize` keeps (an empty layer counting its largest; one per layer
+for softmax gates), before any fit to the budget; the (fitted) spec is built at checkpoints
+and at the end. Run directory: ``config.yaml``
 (resolved), ``gates.csv`` and ``scalars.csv``, ``checkpoints/last.pt`` (atomic),
 ``final_spec.json`` and ``run.json`` (a summary: status, steps, timing, budget, final FLOPs,
-world size). Set-up, AMP, the non-finite stop, checkpoints, resume and SIGTERM are the shared
-loop's (:mod:`archtools.search.loop`).
+world size, and ``impl``: the implementation :func:`archtools.nn.backend.choose_impl` chose
+for the device and AMP dtype, with its reason). Set-up, AMP, the non-finite stop, checkpoints,
+resume and SIGTERM are the shared loop's (:mod:`archtools.search.loop`).
 
 Example:
     >>> from archtools.search.config import build_search_config
@@ -47,6 +52,7 @@ import torch
 from torch import Tensor, nn
 
 from archtools.flops import GFLOP, arch_cost, space_costs
+from archtools.nn.backend import choose_impl
 from archtools.nn.fused.layer import FastMixedLayer
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
@@ -154,12 +160,14 @@ class Search(RunLoop):
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
+        # the layers' compute dtype: the autocast dtype under AMP (the parameters stay float32)
+        self.impl = choose_impl(rt.device, rt.amp_dtype or torch.float32, cfg.impl, cfg.activations)
         sn = Supernet(
             cfg.keypoints,
             cfg.space(),
             gate=cfg.gate,
             alpha_init=cfg.alpha_init,
-            impl=cfg.impl,
+            impl=self.impl,
             activations=cfg.activations,
         )
         self.held = sn.mask.clone()  # CPU copies: what the trace holds
@@ -174,7 +182,7 @@ class Search(RunLoop):
             self.pruner = CandidatePruner(self.held, cfg.prune_threshold, cfg.prune_patience)
         # pruned fast blocks leave parameters unused (the same ones on every rank: the alphas
         # are kept equal); DDP must then look for them in each backward pass
-        unused = self.pruner is not None and cfg.impl == "fast"
+        unused = self.pruner is not None and self.impl.impl == "fused"
         self.model: nn.Module = self.wrap_ddp(self.supernet, find_unused=unused)
         costs = space_costs(cfg.height, cfg.width, cfg.keypoints, cfg.convention)
         self.flops = FlopsTerm(costs)
@@ -487,6 +495,7 @@ class Search(RunLoop):
             "alpha_sync": {"checks": self.sync_checks, "max_abs_diff": 0.0},
             "resumed_from": self.resumed_from,
             "failure": failure,
+            "impl": self.impl.as_dict(),
         }
 
     def run(self) -> SearchResult:
