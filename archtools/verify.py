@@ -247,6 +247,18 @@ class _Positional(nn.Module):
         return self.inner(inp)
 
 
+class _Packed(nn.Module):
+    """Calls the wrapped module with its positional arguments packed into one list."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, *tensors: torch.Tensor) -> Any:
+        """``inner(list(tensors))``."""
+        return self.inner(list(tensors))
+
+
 def _import_calflops() -> Any:
     """``calflops.flops_counter`` without the package ``__init__`` (which imports transformers)."""
     import importlib
@@ -342,9 +354,12 @@ def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -
             return int(macs if tool == "deepspeed-macs" else flops)
         if tool == "calflops":
             cf = _import_calflops()
+            # calflops moves each positional argument to the device: a list (the fusion's
+            # inputs) goes in as separate tensors that a wrapper packs back into a list
+            listed = isinstance(inp, list)
             flops, _, _ = cf.calculate_flops(
-                module,
-                args=[inp],
+                _Packed(module) if listed else module,
+                args=list(inp) if listed else [inp],
                 print_results=False,
                 print_detailed=False,
                 output_as_string=False,
