@@ -78,11 +78,11 @@ def test_parts_eval_large(dialect: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("hw", PROOF_TRAIN_SIZES)
 @pytest.mark.parametrize("dialect", TRAINING)
-def test_parts_training(dialect: str, hw: tuple[int, int]) -> None:
+def test_parts_training(dialect: str) -> None:
+    # at the first training size; the whole networks run training mode at the second
     _need(dialect)
-    _assert_ok(verify_dialect(dialect, *hw, training=True, layers=PROOF_LAYERS))
+    _assert_ok(verify_dialect(dialect, *PROOF_TRAIN_SIZES[0], training=True, layers=PROOF_LAYERS))
 
 
 @pytest.mark.parametrize("dialect", MEASURED)
