@@ -35,7 +35,8 @@ resume and SIGTERM are the shared loop's (:mod:`archtools.search.loop`).
 
 Example:
     >>> from archtools.search.config import build_search_config
-    >>> at = schedules_of(build_search_config({"steps": 11}).resolved()).at
+    >>> cfg = build_search_config({"steps": 11, "lambda_start": 0.1, "lambda_end": 1.0})
+    >>> at = schedules_of(cfg.resolved()).at
     >>> [round(at(s, 11)["lambda"], 2) for s in (1, 6, 11)], round(at(11, 11)["eps"], 6)
     ([0.1, 0.55, 1.0], 0.001)
 """
