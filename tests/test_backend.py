@@ -98,7 +98,8 @@ def test_requests_and_aliases() -> None:
 
 
 def test_measurement_table_is_complete() -> None:
-    assert {(m.cpu, m.native) for m in MEASURED} >= {("avx512", True), ("avx2", True)}
+    assert {(m.cpu, m.native) for m in MEASURED} >= {("avx512", True), ("avx2", True),
+                                                     ("avx2", False)}  # fmt: skip
     for m in MEASURED:
         assert m.speedup > 0 and m.command and "reports/bench-supernet.md" in m.where
 

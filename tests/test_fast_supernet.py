@@ -413,9 +413,10 @@ def test_activations_option_reaches_the_layers() -> None:
     from archtools.nn.supernet import Supernet
     from archtools.search.config import build_search_config
 
-    sn = Supernet(9, allowed=RESTRICTED, activations="all")
+    sn = Supernet(9, allowed=RESTRICTED, impl="fused", activations="all")
     assert {layer.checkpoint for layer in sn.net.layers} == {"all"}
-    assert {layer.checkpoint for layer in Supernet(9, allowed=RESTRICTED).net.layers} == {"lean"}
+    default = Supernet(9, allowed=RESTRICTED, impl="fused").net.layers
+    assert {layer.checkpoint for layer in default} == {"lean"}
     with pytest.raises(ArchtoolsError, match="activations must be one of"):
         Supernet(9, allowed=RESTRICTED, activations="sometimes")
     assert build_search_config({}, {"activations": "none"}).activations == "none"

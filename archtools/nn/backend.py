@@ -69,6 +69,10 @@ MEASURED: tuple[Measurement, ...] = (
     Measurement("avx2", True, 1.75, "1.75x (44.5 s naive, 25.5 s fused)",
                 "archtools search --resolution 64x64 --steps 5",
                 "AMD EPYC, AVX2, no AVX-512, 2 cores; issue 15, reports/bench-supernet.md"),
+    Measurement("avx2", False, 1.16, "1.16x and 11.6x per step pair, wall (medians 2.2x)",
+                "weight steps, 64x64, batch 2, 19 candidates, ARCHTOOLS_NATIVE=0, 2 threads",
+                "AMD EPYC, AVX2, no AVX-512; one pair under load 13-18 from other work on "
+                "the 2 cores; reports/bench-supernet.md"),
 )  # fmt: skip
 """Every measurement the rule of :func:`choose_impl` rests on (CPU only: the fused path has
 never been measured faster on a GPU). The runs are in ``reports/bench-supernet.md``."""
@@ -156,9 +160,12 @@ def choose_impl(
     without them otherwise), with ``activations: lean`` (the mode measured) and float32;
     naive everywhere else. Measured: AVX-512 CPU with native kernels 3.0-3.6x at 128x128
     batch 8; AMD EPYC with AVX2 and no AVX-512, native kernels: 1.22x at 128x128 batch 8
-    (bench) and 1.75x in ``archtools search --resolution 64x64 --steps 5``. Without native
-    kernels (``ARCHTOOLS_NATIVE=0``, no compiler) the fused path has no measurement that
-    shows it faster, so ``auto`` picks naive there.
+    (bench) and 1.75x in ``archtools search --resolution 64x64 --steps 5``; the same EPYC
+    without native kernels (``ARCHTOOLS_NATIVE=0``), weight steps at 64x64 batch 2: 1.16x
+    and 11.6x in the two step pairs of one paced pair of processes (wall; naive 373 and 321
+    s, fused 32 and 277 s per step, the machine under a load of 13-18 from other work: a
+    noisy figure, but every step faster). AVX-512 without native kernels, and CPUs with
+    neither AVX2 nor AVX-512, were never measured: naive.
 
     ``naive`` and ``fused`` (alias ``fast``) are taken as requested; a fused choice still
     runs native kernels only where they can.
