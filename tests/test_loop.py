@@ -53,6 +53,8 @@ def test_search_under_bf16_autocast_on_the_cpu(tmp_path: Path, impl: str) -> Non
     result = run_search(cfg, tmp_path / "run")
     assert result.summary["amp"] == "bf16" and result.summary["status"] == "complete"
     assert result.summary["impl"]["impl"] == impl  # what ran is recorded
+    assert result.summary["objective"]["flops_unit"] == cfg.flops_unit
+    assert result.summary["discretization"]["budget_gflops"] == result.summary["budget_gflops"]
     scalars = pd.read_csv(tmp_path / "run" / "scalars.csv")
     cols = ["loss_train", "loss_total", "grad_norm_weights", "grad_norm_arch"]
     assert scalars[cols].notna().all().all() and (scalars[cols].abs() < float("inf")).all().all()

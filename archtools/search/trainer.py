@@ -29,7 +29,8 @@ for softmax gates), before any fit to the budget; the (fitted) spec is built at 
 and at the end. Run directory: ``config.yaml``
 (resolved), ``gates.csv`` and ``scalars.csv``, ``checkpoints/last.pt`` (atomic),
 ``final_spec.json`` and ``run.json`` (a summary: status, steps, timing, budget, final FLOPs,
-world size, and ``impl``: the implementation :func:`archtools.nn.backend.choose_impl` chose
+world size, ``objective`` and ``discretization``: :func:`archtools.search.discretize.run_fields`,
+and ``impl``: the implementation :func:`archtools.nn.backend.choose_impl` chose
 for the device and AMP dtype, with its reason). Set-up, AMP, the non-finite stop, checkpoints,
 resume and SIGTERM are the shared loop's (:mod:`archtools.search.loop`).
 
@@ -59,7 +60,7 @@ from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
 from archtools.search.data import BatchOrder, config_splits
-from archtools.search.discretize import supernet_spec
+from archtools.search.discretize import run_fields, supernet_spec
 from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
 from archtools.search.prune import CandidatePruner
@@ -467,8 +468,10 @@ class Search(RunLoop):
         done_here = self.step - (self.resumed_from[-1] if self.resumed_from else 0)
         here = time.perf_counter() - self.t0
         final = None
+        fields: dict[str, Any] = {}
         if status != "failed":  # a failed run's alphas may hold the non-finite values
             spec = self.spec()
+            fields = run_fields(spec, cfg)  # the FLOPs term and the fit to the budget
             gflops = arch_cost(spec.to_arch(), cfg.height, cfg.width, cfg.keypoints, cfg.convention)
             final = {
                 "flops_expected_gflops": round(self.final_flops(), 6),
@@ -497,6 +500,7 @@ class Search(RunLoop):
             "resumed_from": self.resumed_from,
             "failure": failure,
             "impl": self.impl.as_dict(),
+            **fields,
         }
 
     def run(self) -> SearchResult:
