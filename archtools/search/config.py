@@ -33,12 +33,12 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from archtools.budget.fit import FitMode
 from archtools.data.heatmaps import DEFAULT_SIGMA
 from archtools.data.options import RUNTIME_DATA_KEYS, DataConfig, as_block, merge_blocks
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
 from archtools.io import atomic_write_text, read_text_file
-from archtools.budget.fit import FitMode
 from archtools.search.schedules import DEFAULT_LAMBDA, ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
 from archtools.space.searchspace import SearchSpace
