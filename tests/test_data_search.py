@@ -128,3 +128,16 @@ def test_bad_data_flags_are_named(
     err = _refused(["search", "--out", out, "--data", str(bop), "--layout", "bop",
                     "--set", "data.augment.rotat=3", *TINY], capsys)  # fmt: skip
     assert "data.augment.rotat" in err
+
+
+def test_search_run_json_counts_the_skipped_items(tmp_path: Path) -> None:
+    """A corrupt image under ``data.on_error: skip``: the search runs and run.json names it."""
+    root = export_bop(SyntheticDataset(8, 64, 64, seed=3), tmp_path / "lm")
+    bad = sorted((root / "test" / "000001" / "rgb").iterdir())[2]
+    bad.write_bytes(b"not a png")
+    run = tmp_path / "search"
+    data = ["--data", str(root), "--layout", "bop", "--set", "data.on_error=skip"]
+    assert _search(run, data, 2)["status"] == "complete"
+    entry = json.loads((run / "run.json").read_text())["data"]
+    skipped = [s for rank in entry["ranks"] for k in ("train", "val") for s in rank[k]["skipped"]]
+    assert entry["skipped"] == 1 and bad.name in skipped[0]["source"]

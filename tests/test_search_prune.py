@@ -23,6 +23,7 @@ from torch.overrides import TorchFunctionMode
 
 from archtools.errors import ArchtoolsFailure
 from archtools.search.config import build_search_config
+from archtools.search.loop import Hooks
 from archtools.search.objective import heatmap_loss
 from archtools.search.trainer import Search, run_search
 from archtools.space.candidates import get_candidate
@@ -149,12 +150,17 @@ def test_pruned_blocks_are_not_executed(pruned: Search) -> None:
                 assert reads.count[key] > 0 and grads[key] > 0, key
 
 
+def _nan_at(step: int) -> Callable[[int, str, Tensor], Tensor]:
+    """A test hook: the weights step ``step`` sees a NaN batch."""
+    return lambda s, phase, x: x * float("nan") if (s, phase) == (step, "weights") else x
+
+
 def test_resume_restores_the_pruner_bit_exactly(pruned: Search, tmp_path: Path) -> None:
     run = tmp_path / "faulted"
     # a NaN at step 8 stops the run; the last good checkpoint (step 6) already holds pruned
     # candidates (pruned at step 4)
     with pytest.raises(ArchtoolsFailure):
-        run_search(build_search_config({**PRUNE, "fault_nan_at_step": 8}), run)
+        run_search(build_search_config(PRUNE), run, hooks=Hooks(on_batch=_nan_at(8)))
     ck = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
     assert ck["step"] == 6 and int((~ck["pruner"]["live"] & pruned.supernet.mask).sum()) > 0
     run_search(build_search_config(PRUNE), run, resume=True)

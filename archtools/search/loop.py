@@ -171,6 +171,7 @@ class RunLoop:
         self.lock = RunLock(self.run_dir)
         self.how: Start = "fresh"
         self.losses: list[tuple[int, str, Tensor]] = []
+        self.data_report: dict[str, Any] | None = None  # set by subclasses after the splits
 
     # -- set-up ------------------------------------------------------------------------------
     def start(self, resume: bool, restart: bool) -> None:
@@ -304,6 +305,8 @@ class RunLoop:
     def write_summary(self, status: str, failure: str | None = None) -> dict[str, Any]:
         """``run.json`` (rank 0 writes it); returns it."""
         summary = {"format": RUN_FORMAT, "kind": self.kind, **self.summary(status, failure)}
+        if self.data_report is not None:  # what the data check found (skipped items)
+            summary["data"] = self.data_report
         if self.rt.is_main:
             atomic_write_text(self.run_dir / RUN_NAME, json.dumps(summary, indent=2) + "\n")
         return summary

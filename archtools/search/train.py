@@ -31,7 +31,7 @@ from archtools.flops import GFLOP, arch_cost
 from archtools.nn.network import build_network
 from archtools.search.checkpoint import MODEL_FORMAT, save_checkpoint
 from archtools.search.config import CONFIG_NAME, TrainConfig, save_config
-from archtools.search.data import BatchOrder, CachedSplit, config_splits
+from archtools.search.data import BatchOrder, CachedSplit, config_splits, data_summary
 from archtools.search.loop import Hooks, RunLoop
 from archtools.search.objective import heatmap_loss
 from archtools.search.rundir import MODEL_NAME, SPEC_NAME
@@ -133,6 +133,7 @@ class Training(RunLoop):
         self.start(resume, restart)
         try:
             self.train, self.val = config_splits(cfg)
+            self.data_report = data_summary(rt, self.train, self.val)
             self.order = BatchOrder(len(self.train), cfg.batch_size, cfg.seed, rt.rank, rt.world)
             self.total = cfg.resolved_steps(self.order.steps_per_epoch)
             self.net = self.to_device(build_network(spec))

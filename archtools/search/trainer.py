@@ -59,7 +59,7 @@ from archtools.nn.fused.layer import FastMixedLayer
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
-from archtools.search.data import BatchOrder, config_splits
+from archtools.search.data import BatchOrder, config_splits, data_summary
 from archtools.search.discretize import run_fields, supernet_spec
 from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
@@ -158,6 +158,7 @@ class Search(RunLoop):
     def _build(self) -> None:
         cfg, rt = self.cfg, self.rt
         self.train, self.val = config_splits(cfg)
+        self.data_report = data_summary(rt, self.train, self.val)
         self.train_order = BatchOrder(len(self.train), cfg.batch_size, cfg.seed, rt.rank, rt.world)
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
