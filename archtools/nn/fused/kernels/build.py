@@ -17,8 +17,8 @@ compiler's ``-Wall`` warnings are kept beside it (``.log``) and printed to stder
 - ``avx512``: the AVX-512 build; on a CPU without AVX-512F it is compiled for
   ``x86-64-v4`` and cannot run there (:func:`runnable` says why).
 
-``python -m archtools.nn.fused.kernels.build --isa avx512`` compiles one build and prints
-where it is (CI compiles the AVX-512 build this way on a CPU that cannot run it).
+:func:`main` (``build.main(["--isa", "avx512"])``) compiles one build and prints where it is
+(``.ci/run`` compiles the AVX-512 build this way on a CPU that cannot run it).
 
 Example:
     >>> resolve_isa("auto", frozenset({"avx2", "avx512f"})), resolve_isa("auto", frozenset())
@@ -214,7 +214,3 @@ def main(argv: list[str] | None = None) -> int:
     if build.warnings:
         print(build.warnings)
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover - the CI entry point
-    raise SystemExit(main())
