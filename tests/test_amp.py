@@ -6,6 +6,12 @@ Tolerances, bf16 against float32 (bf16 keeps 8 bits of mantissa, a relative roun
 in relative L2 norm with a cosine similarity of at least ``GRAD_COS`` = 0.99; all finite.
 The references are the naive modules in float32 (the fused ones equal them within float32
 rounding, ``tests/test_fast_supernet.py``).
+
+The whole supernet at 64x64, batch 2, is held to the loss tolerance and to looser gradient
+ones, ``NET_GRAD_RTOL`` = 1.0 and ``NET_GRAD_COS`` = 0.5: its deepest batch norms normalise
+over 2 x 2 x 2 values, which amplifies bf16 rounding; measured for the naive supernet itself,
+bf16 against float32: loss 0.4772 against 0.4743 (0.6%), gradients 0.55 apart in relative
+norm, cosine 0.85.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ from archtools.space import LAYERS
 LOSS_RTOL = 0.05
 GRAD_RTOL = 0.15
 GRAD_COS = 0.99
+NET_GRAD_RTOL = 1.0
+NET_GRAD_COS = 0.5
 NAMES = ["k3_e1_g3", "k5_e3_g5", "skip"]
 RESTRICTED = ["k3_e1_g3", "k5_e3_g5", "k7_e6_g3", "skip"]
 
@@ -42,13 +50,20 @@ def _layer_step(mod: nn.Module, x: Tensor, w: Tensor, amp: bool) -> tuple[Tensor
     return loss.detach().float(), torch.cat(flat)
 
 
-def _assert_close(loss: Tensor, grad: Tensor, ref_loss: Tensor, ref_grad: Tensor) -> None:
+def _assert_close(
+    loss: Tensor,
+    grad: Tensor,
+    ref_loss: Tensor,
+    ref_grad: Tensor,
+    rtol: float = GRAD_RTOL,
+    min_cos: float = GRAD_COS,
+) -> None:
     assert bool(torch.isfinite(loss)) and bool(torch.isfinite(grad).all())
     assert float((loss - ref_loss).abs()) <= LOSS_RTOL * float(ref_loss.abs()) + 1e-6
     assert grad.shape == ref_grad.shape
     rel = float((grad - ref_grad).norm() / ref_grad.norm())
     cos = float(F.cosine_similarity(grad, ref_grad, dim=0))
-    assert rel <= GRAD_RTOL and cos >= GRAD_COS, (rel, cos)
+    assert rel <= rtol and cos >= min_cos, (rel, cos)
 
 
 def test_fused_layer_under_autocast_reproduces_and_runs() -> None:
@@ -101,6 +116,7 @@ def test_supernet_bf16_close_to_float32() -> None:
         return Supernet(9, allowed=RESTRICTED, impl=choice, activations=mode).train()
 
     ref = _net_step(build("naive"), x, target, amp=False)
-    _assert_close(*_net_step(build("naive"), x, target, amp=True), *ref)
+    tol = (NET_GRAD_RTOL, NET_GRAD_COS)
+    _assert_close(*_net_step(build("naive"), x, target, amp=True), *ref, *tol)
     for mode in CHECKPOINT_MODES:
-        _assert_close(*_net_step(build("fused", mode), x, target, amp=True), *ref)
+        _assert_close(*_net_step(build("fused", mode), x, target, amp=True), *ref, *tol)
