@@ -141,3 +141,16 @@ def test_search_run_json_counts_the_skipped_items(tmp_path: Path) -> None:
     entry = json.loads((run / "run.json").read_text())["data"]
     skipped = [s for rank in entry["ranks"] for k in ("train", "val") for s in rank[k]["skipped"]]
     assert entry["skipped"] == 1 and bad.name in skipped[0]["source"]
+
+
+def test_search_convention_flag_counts_the_budget_in_that_dialect(tmp_path: Path) -> None:
+    """``--convention torch``: the config records it and the fitted spec meets the budget there."""
+    from archtools.flops import arch_cost
+    from archtools.spec import load_spec
+
+    run = tmp_path / "search"
+    summary = _search(run, [], 2, "--convention", "torch", "--budget-gflops", "0.004")
+    assert yaml.safe_load((run / "config.yaml").read_text())["convention"] == "torch"
+    spec = load_spec(run / "final_spec.json")
+    flops = arch_cost(spec.to_arch(), 32, 32, spec.keypoints, "torch").total_flops
+    assert summary["status"] == "complete" and flops <= 0.004e9

@@ -15,7 +15,13 @@ from pathlib import Path
 
 import typer
 
-from archtools.cli.common import FORMAT_OPTION, PRESET_HELP, RESOLUTION_HELP, resolve_resolution
+from archtools.cli.common import (
+    CONVENTION_OPTION,
+    FORMAT_OPTION,
+    PRESET_HELP,
+    RESOLUTION_HELP,
+    resolve_resolution,
+)
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
 from archtools.flops.conventions import GFLOP
@@ -38,9 +44,7 @@ def count(
     preset: str = typer.Option("linemod", "--preset", help=PRESET_HELP),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RESOLUTION_HELP),
     rel_width: float = typer.Option(1e-3, "--rel-width", help="Target (upper-lower)/upper."),
-    convention: str = typer.Option(
-        "fvcore", "--convention", "-c", help="FLOPs convention (`archtools conventions`)."
-    ),
+    convention: str = CONVENTION_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Count the architectures within a FLOPs budget: a guaranteed [lower, upper] bracket."""

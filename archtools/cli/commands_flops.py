@@ -11,22 +11,9 @@ from pathlib import Path
 
 import typer
 
-from archtools.cli.common import FORMAT_OPTION, RESOLUTION_HELP
+from archtools.cli.common import CONVENTION_OPTION, FORMAT_OPTION, RESOLUTION_HELP
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsFailure
-
-CONVENTION_HELP = (
-    "FLOPs convention (dialect): fvcore (default), torch (alias fma2), torch-train, "
-    "torch-train-corrected, thop, ptflops-pytorch, ptflops-pytorch-nofunc, ptflops-aten, "
-    "deepspeed, calflops, torchinfo, macs. `archtools conventions` lists their rules."
-)
-
-
-def convention_option() -> str:
-    """A ``--convention/-c`` typer option (default fvcore), for every command that counts."""
-    option: str = typer.Option("fvcore", "--convention", "-c", help=CONVENTION_HELP)
-    return option
-
 
 app = typer.Typer()
 """The commands of this module (``flops``, ``conventions``), added to the main app."""
@@ -38,7 +25,7 @@ def flops(
     resolution: str | None = typer.Option(
         None, "--resolution", "-r", help=RESOLUTION_HELP + " Default: the spec's input."
     ),
-    convention: str = convention_option(),
+    convention: str = CONVENTION_OPTION,
     training: bool = typer.Option(
         False,
         "--training",

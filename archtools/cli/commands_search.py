@@ -31,7 +31,7 @@ from archtools.cli.commands_data import (
     SUBSET_OPTION,
     data_block,
 )
-from archtools.cli.common import FORMAT_OPTION
+from archtools.cli.common import CONVENTION_HELP, FORMAT_OPTION
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
 
@@ -144,7 +144,13 @@ def search(
     ),
     seed: int | None = typer.Option(None, "--seed", help="Seed (default 0)."),
     impl: str | None = typer.Option(
-        None, "--impl", help="Supernet layers: fast (default, fused) or naive."
+        None,
+        "--impl",
+        help="Supernet implementation: auto (default: archtools.nn.backend.choose_impl picks "
+        "for the device), fused or naive.",
+    ),
+    convention: str | None = typer.Option(
+        None, "--convention", "-c", help=CONVENTION_HELP + " Counts the budget and the hinge."
     ),
     resume: bool = RESUME_OPTION,
     restart: bool = RESTART_OPTION,
@@ -169,6 +175,7 @@ def search(
         "batch_size": batch_size,
         "seed": seed,
         "impl": impl,
+        "convention": convention,
     }
     over = _overrides(resolution, steps, epochs, sets, progress, **flags)
     cfg = _merged(build, out, config, over, resume)

@@ -9,6 +9,7 @@ import typer
 
 from archtools.cli import commands_budget
 from archtools.cli.common import (
+    CONVENTION_OPTION,
     FORMAT_OPTION,
     PRESET_HELP,
     RESOLUTION_HELP,
@@ -31,9 +32,7 @@ def space(
     ctx: typer.Context,
     preset: str = typer.Option("linemod", "--preset", help=PRESET_HELP),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RESOLUTION_HELP),
-    convention: str = typer.Option(
-        "fvcore", "--convention", "-c", help="FLOPs convention (`archtools conventions`)."
-    ),
+    convention: str = CONVENTION_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Print the exact size of the space and a per-layer table (shapes, candidate FLOPs min/max)."""

@@ -19,7 +19,13 @@ from typing import Any
 
 import typer
 
-from archtools.cli.common import FORMAT_OPTION, PRESET_HELP, RESOLUTION_HELP, resolve_resolution
+from archtools.cli.common import (
+    CONVENTION_OPTION,
+    FORMAT_OPTION,
+    PRESET_HELP,
+    RESOLUTION_HELP,
+    resolve_resolution,
+)
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
 from archtools.io import atomic_write_text
@@ -145,6 +151,7 @@ def sample(
     budget_gflops: float | None = typer.Option(
         None, "--budget-gflops", help="Draw uniformly among the architectures within this budget."
     ),
+    convention: str = CONVENTION_OPTION,
 ) -> None:
     """Draw N uniformly random architectures of fpgnas-v1 as specs."""
     if n < 1:
@@ -159,7 +166,7 @@ def sample(
         from archtools.cli.commands_budget import to_flops
 
         budget = to_flops(budget_gflops, "--budget-gflops")
-        specs = sample_specs_under_budget(n, seed, h, w, k, budget)
+        specs = sample_specs_under_budget(n, seed, h, w, k, budget, convention=convention)
     if out is None:
         for s in specs:
             sys.stdout.write(json.dumps(spec_to_dict(s), ensure_ascii=False) + "\n")

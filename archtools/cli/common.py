@@ -16,6 +16,13 @@ from archtools.space.macro import DEFAULT_PRESET, get_preset, parse_resolution
 FORMAT_OPTION = typer.Option(
     Format.table, "--format", "-f", help="Output format: table, json or md."
 )
+CONVENTION_HELP = (
+    "FLOPs convention (dialect): fvcore (default), torch (alias fma2), torch-train, "
+    "torch-train-corrected, thop, ptflops-pytorch, ptflops-pytorch-nofunc, ptflops-aten, "
+    "deepspeed, calflops, torchinfo, macs. `archtools conventions` lists their rules."
+)
+CONVENTION_OPTION = typer.Option("fvcore", "--convention", "-c", help=CONVENTION_HELP)
+"""``--convention/-c`` of every command that counts FLOPs."""
 PRESET_HELP = (
     "Preset resolution and keypoints: linemod (512x512, K=9) or speedplus (768x512 WxH, K=11)."
 )

@@ -455,6 +455,8 @@ class Search(RunLoop):
             threshold=cfg.threshold,
             name=f"search-{self.run_dir.name}",
             meta=meta,
+            fit=cfg.fit,
+            convention=cfg.convention,
         )
 
     def final_flops(self) -> float:
