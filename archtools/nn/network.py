@@ -22,10 +22,14 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
+from functools import partial
 from typing import Protocol
 
+import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.blocks import MixedLayer
@@ -108,6 +112,10 @@ class Network(nn.Module):
         layers: ``nn.ModuleList`` of 16 :class:`MixedLayer`.
         fusion: a :class:`FusionBase` (with an arch) or a :class:`FusionChoice`.
         head: :class:`Head`.
+        recompute: indices of the searchable layers whose activations are recomputed in the
+            backward pass instead of saved (activation checkpointing; the memory plan of
+            :mod:`archtools.search.memory` sets it); their batch norms' running statistics are
+            updated once per step, in the forward pass, as without recomputation.
 
     Raises:
         ArchtoolsError: for both ``arch`` and ``layer_names``, a wrong number of layers, an
@@ -141,6 +149,7 @@ class Network(nn.Module):
             MixedLayer(lay, n) for lay, n in zip(LAYERS, names, strict=True)
         )
         self.head = Head(self.keypoints)
+        self.recompute: set[int] = set()
 
     def forward(
         self,
@@ -167,7 +176,12 @@ class Network(nn.Module):
         x = self.stem(x)
         feats: list[Tensor] = []
         for i, layer in enumerate(self.layers):
-            x = layer(x, None if layer_weights is None else layer_weights[i])
+            w = None if layer_weights is None else layer_weights[i]
+            if i in self.recompute and torch.is_grad_enabled():
+                contexts = partial(_recompute_contexts, layer)
+                x = checkpoint(layer, x, w, use_reentrant=False, context_fn=contexts)
+            else:
+                x = layer(x, w)
             if i in FUSION_TAPS:
                 feats.append(x)
         if isinstance(self.fusion, FusionChoice):
@@ -177,6 +191,30 @@ class Network(nn.Module):
         else:
             fused = self.fusion(feats)
         return self.head(fused)
+
+
+@contextlib.contextmanager
+def _frozen_batch_norms(module: nn.Module) -> Iterator[None]:
+    """Batch norms of ``module`` normalise as usual but leave their running statistics alone."""
+    bns = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.momentum, None if m.num_batches_tracked is None else m.num_batches_tracked.clone())
+             for m in bns]  # fmt: skip
+    for m in bns:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, (momentum, tracked) in zip(bns, saved, strict=True):
+            m.momentum = momentum
+            if tracked is not None and m.num_batches_tracked is not None:
+                m.num_batches_tracked.copy_(tracked)
+
+
+def _recompute_contexts(
+    layer: nn.Module,
+) -> tuple[contextlib.AbstractContextManager[None], contextlib.AbstractContextManager[None]]:
+    """Checkpoint contexts: the forward pass as usual, the recomputation with frozen BN stats."""
+    return contextlib.nullcontext(), _frozen_batch_norms(layer)
 
 
 class SpecLike(Protocol):

@@ -213,6 +213,12 @@ class SearchConfig(RunConfig):
         description="supernet implementation: auto (archtools.nn.backend.choose_impl: fused "
         "only where measured faster), naive, or fused (alias fast)",
     )
+    memory_limit_gb: float | None = Field(
+        None,
+        gt=0,
+        description="memory the step may use (archtools.search.memory plans recomputation and "
+        "refuses a batch that cannot fit); default: the CUDA device's memory, none on the CPU",
+    )
     activations: Literal["lean", "all", "auto", "none"] = Field(
         "lean",
         description="what the fast layers keep for the backward pass: lean (hand-written "

@@ -62,6 +62,7 @@ from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
 from archtools.search.data import BatchOrder, config_splits, data_summary
 from archtools.search.discretize import run_fields, supernet_spec
 from archtools.search.loop import Hooks, RunLoop, seed_everything
+from archtools.search.memory import plan_for_run, recompute_layers
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
 from archtools.search.prune import CandidatePruner
 from archtools.search.rundir import FINAL_SPEC_NAME, RUN_FILES, RUN_FORMAT, RUN_NAME
@@ -165,6 +166,8 @@ class Search(RunLoop):
         self.schedules = schedules_of(cfg)
         # the layers' compute dtype: the autocast dtype under AMP (the parameters stay float32)
         self.impl = choose_impl(rt.device, rt.amp_dtype or torch.float32, cfg.impl, cfg.activations)
+        # refused here, before the first step, when the batch cannot fit the device's memory
+        self.memory_plan = plan_for_run(cfg, rt.device, rt.amp, self.impl.impl)
         sn = Supernet(
             cfg.keypoints,
             cfg.space(),
@@ -173,6 +176,7 @@ class Search(RunLoop):
             impl=self.impl,
             activations=cfg.activations,
         )
+        sn.net.recompute = recompute_layers(self.memory_plan)
         self.held = sn.mask.clone()  # CPU copies: what the trace holds
         self.fusion_held = sn.fusion_mask.clone()
         self.supernet: Supernet = self.to_device(sn)  # type: ignore[assignment]
@@ -503,6 +507,7 @@ class Search(RunLoop):
             "resumed_from": self.resumed_from,
             "failure": failure,
             "impl": self.impl.as_dict(),
+            "memory_plan": self.memory_plan,
             **fields,
         }
 
