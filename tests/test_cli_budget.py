@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from archtools.budget import count_under_budget
 from archtools.cli.main import app, main
 from archtools.flops import arch_cost
-from archtools.budget import count_under_budget
 from archtools.spec import parse_spec
 
 RUNNER = CliRunner()

@@ -14,8 +14,8 @@ from archtools.data.export import MM, export_bop
 from archtools.data.models import write_ply_vertices
 from archtools.data.synthetic import SyntheticDataset
 from archtools.errors import ArchtoolsError
-from archtools.pose.evaluate import evaluate_keypoints
 from archtools.geometry import project
+from archtools.pose.evaluate import evaluate_keypoints
 
 SYN = SyntheticDataset(4, 96, 128, seed=6)
 SCENE = Path("test/000001")

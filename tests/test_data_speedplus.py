@@ -13,8 +13,8 @@ from archtools.data.export import export_speedplus
 from archtools.data.speedplus import SpeedPlusDataset, read_camera
 from archtools.data.synthetic import SyntheticDataset
 from archtools.errors import ArchtoolsError
-from archtools.pose.evaluate import evaluate_keypoints
 from archtools.geometry import project, quat_to_rotation
+from archtools.pose.evaluate import evaluate_keypoints
 
 SYN = SyntheticDataset(3, 64, 96, keypoints=11, seed=9)
 DIST = np.array([-0.2, 0.1, 0.002, -0.001, 0.01])

@@ -32,10 +32,10 @@ from typing import Any
 import numpy as np
 
 from archtools.bench.flops import machine_line
-from archtools.io import atomic_write_text
 from archtools.budget import BudgetSampler, count_under_budget
-from archtools.space.macro import get_preset
 from archtools.budget.sums import _space_sums, space_sums
+from archtools.io import atomic_write_text
+from archtools.space.macro import get_preset
 
 
 def _median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:

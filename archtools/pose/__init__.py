@@ -15,7 +15,6 @@ Example:
     0.0
 """
 
-from archtools.pose.decode import argmax_keypoints, heatmaps_to_keypoints, soft_argmax
 from archtools.geometry import (
     Crop,
     HeatmapGrid,
@@ -28,6 +27,7 @@ from archtools.geometry import (
     rotation_to_quat,
     transform,
 )
+from archtools.pose.decode import argmax_keypoints, heatmaps_to_keypoints, soft_argmax
 from archtools.pose.metrics import (
     ADD_THRESHOLD,
     SpeedScore,

@@ -30,8 +30,8 @@ import numpy as np
 
 from archtools.data.sample import Sample, batch_images
 from archtools.errors import ArchtoolsError
-from archtools.pose.decode import Kind, Method, heatmaps_to_keypoints
 from archtools.geometry import rotation_to_quat
+from archtools.pose.decode import Kind, Method, heatmaps_to_keypoints
 from archtools.pose.metrics import (
     ADD_THRESHOLD,
     add_or_add_s,
