@@ -141,6 +141,11 @@ def test_search_run_json_counts_the_skipped_items(tmp_path: Path) -> None:
     entry = json.loads((run / "run.json").read_text())["data"]
     skipped = [s for rank in entry["ranks"] for k in ("train", "val") for s in rank[k]["skipped"]]
     assert entry["skipped"] == 1 and bad.name in skipped[0]["source"]
+    # the run's report lists it too
+    res = CliRunner().invoke(app, ["report", str(run), "-o", str(tmp_path / "rep")])
+    assert res.exit_code == 0, res.output
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "data items skipped" in md and bad.name in md
 
 
 def test_search_convention_flag_counts_the_budget_in_that_dialect(tmp_path: Path) -> None:

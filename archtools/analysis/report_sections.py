@@ -143,6 +143,7 @@ def _run_section(doc: Document, k: int, src: Source, m: TraceMetrics) -> None:
                     "final fusion probabilities",
                     ", ".join(f"{n} {p:.3f}" for n, p in s["fusion_final"].items()),
                 ),
+                *_data_rows(t.info.summary),
             ]
         ),
     )
@@ -214,6 +215,18 @@ def _run_section(doc: Document, k: int, src: Source, m: TraceMetrics) -> None:
                 "info" if same else "warning",
             )
         )
+
+
+def _data_rows(summary: dict[str, Any]) -> list[tuple[str, Any]]:
+    """The run's data check (``run.json``'s ``data``): items skipped under ``on_error: skip``."""
+    data = summary.get("data")
+    if not isinstance(data, dict):
+        return []
+    skipped = [s for r in data.get("ranks", []) for k in ("train", "val")
+               for s in r.get(k, {}).get("skipped", [])]  # fmt: skip
+    rows: list[tuple[str, Any]] = [("data items skipped", data.get("skipped", len(skipped)))]
+    rows += [(f"skipped: {s.get('source', '?')}", s.get("error", "")) for s in skipped[:20]]
+    return rows
 
 
 def source_section(doc: Document, k: int, src: Source, threshold: float) -> TraceMetrics | None:

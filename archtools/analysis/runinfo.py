@@ -93,6 +93,7 @@ class RunInfo:
         final_spec_path: the trainer's final spec, when present.
         notes: one line per default that stood in, or other remark.
         run_name: a label overriding the directory's name.
+        summary: an archtools run's ``run.json`` (empty for a foreign trace).
     """
 
     run_dir: Path | None
@@ -111,6 +112,7 @@ class RunInfo:
     final_spec_path: Path | None = None
     notes: list[str] = field(default_factory=list)
     run_name: str | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -266,6 +268,7 @@ def _own_info(
         cfg_path,
         spec_path if spec_path.is_file() else None,
         notes,
+        summary=summary,
     )
 
 
