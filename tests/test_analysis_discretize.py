@@ -99,3 +99,14 @@ def test_cli_discretize_writes_the_spec(tmp_path: Path) -> None:
     assert r.exit_code == 0
     printed = loads_spec(r.stdout)
     assert printed.compact_id() == discretize(read_trace(run)).compact_id()
+
+
+def test_cli_discretize_to_stdout_prints_the_spec_alone(tmp_path: Path) -> None:
+    """``-o -``: stdout is the spec and nothing else, so it can be piped."""
+    run = synth_run(tmp_path / "r", steps=20, height=RES, width=RES)
+    r = CliRunner().invoke(app, ["discretize", str(run), "-t", "0.6", "-o", "-"])
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "s.json"
+    to_file = CliRunner().invoke(app, ["discretize", str(run), "-t", "0.6", "-o", str(out)])
+    assert to_file.exit_code == 0, to_file.output
+    assert loads_spec(r.stdout).compact_id() == load_spec(out).compact_id()

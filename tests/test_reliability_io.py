@@ -166,6 +166,7 @@ def test_dash_writes_to_stdout(tmp_path: Path, cli_here: Any) -> None:
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["fusion"] == "se"
     assert not (Path.cwd() / "-").exists()
+    assert res.stderr == ""  # no "wrote -"
 
 
 def test_every_writer_shares_the_target_check(fifo: Path, tmp_path: Path) -> None:

@@ -125,6 +125,8 @@ def discretize_cmd(
         spec, _ = fit_spec(spec, t.weights[i], t.fusion[i], budget, t.costs(), **held)
     if output is not None:
         save_spec(spec, output)
+        if str(output) == "-":  # stdout holds the spec alone, for a pipe
+            return
     meta = spec.meta
     summary = [
         ("name", spec.name),

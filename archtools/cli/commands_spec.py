@@ -68,7 +68,8 @@ def _write_or_print(text: str, output: Path | None) -> None:
         sys.stdout.write(text)
     else:
         atomic_write_text(output, text)
-        typer.echo(f"wrote {output}", err=True)
+        if str(output) != "-":
+            typer.echo(f"wrote {output}", err=True)
 
 
 def validate_files(paths: list[Path]) -> list[dict[str, Any]]:
