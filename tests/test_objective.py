@@ -11,7 +11,7 @@ from archtools.nn.supernet import Supernet
 from archtools.search.config import build_search_config
 from archtools.search.discretize import run_fields, supernet_discretization
 from archtools.search.objective import flops_penalty, hinge_scale
-from archtools.search.schedules import DEFAULT_LAMBDA
+from archtools.search.schedules import DEFAULT_LAMBDA, DEFAULT_LR_ARCH
 
 
 def test_lambda_defaults_follow_the_unit() -> None:
@@ -22,6 +22,16 @@ def test_lambda_defaults_follow_the_unit() -> None:
     assert (paper.lambda_start, paper.lambda_end) == DEFAULT_LAMBDA["gflops"]
     given = build_search_config({"flops_unit": "gflops"}, {"lambda_end": 3.0}).resolved()
     assert (given.lambda_start, given.lambda_end) == (DEFAULT_LAMBDA["gflops"][0], 3.0)
+
+
+def test_architecture_lr_defaults_follow_the_unit() -> None:
+    """The paper's unit keeps SPEC section 9's 1e-2 -> 1e-4; the budget unit a larger rate."""
+    cfg = build_search_config({}).resolved()
+    assert (cfg.lr_arch_start, cfg.lr_arch_end) == DEFAULT_LR_ARCH["budget"]
+    paper = build_search_config({"flops_unit": "gflops"}).resolved()
+    assert (paper.lr_arch_start, paper.lr_arch_end) == (1e-2, 1e-4)
+    given = build_search_config({"flops_unit": "gflops"}, {"lr_arch_start": 0.3}).resolved()
+    assert (given.lr_arch_start, given.lr_arch_end) == (0.3, 1e-4)
 
 
 @pytest.mark.parametrize("size", [64, 128, 512])

@@ -39,7 +39,7 @@ from archtools.data.options import RUNTIME_DATA_KEYS, DataConfig, as_block, merg
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
 from archtools.io import atomic_write_text, read_text_file
-from archtools.search.schedules import DEFAULT_LAMBDA, ScheduleKind
+from archtools.search.schedules import DEFAULT_LAMBDA, DEFAULT_LR_ARCH, ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
 from archtools.space.searchspace import SearchSpace
 from archtools.space.selection import (
@@ -178,8 +178,12 @@ class SearchConfig(RunConfig):
     budget_fraction: float = Field(
         0.4, gt=0, le=1, description="budget = this share of the supernet, when none is given"
     )
-    lr_arch_start: float = Field(1e-2, gt=0)
-    lr_arch_end: float = Field(1e-4, gt=0)
+    lr_arch_start: float = Field(
+        DEFAULT_LR_ARCH["budget"][0], gt=0, description="default: the FLOPs unit's"
+    )
+    lr_arch_end: float = Field(
+        DEFAULT_LR_ARCH["budget"][1], gt=0, description="default: the FLOPs unit's"
+    )
     lr_arch_schedule: ScheduleKind = "cosine"
     arch_weight_decay: float = Field(0.0, ge=0)
     eps_start: float | None = Field(None, gt=0, description="default: the gate's")
@@ -252,10 +256,12 @@ class SearchConfig(RunConfig):
     @model_validator(mode="before")
     @classmethod
     def _lambda_of_unit(cls, data: Any) -> Any:
-        """Lambda's start and end default to those of the FLOPs unit (``DEFAULT_LAMBDA``)."""
+        """Lambda's and the architecture lr's defaults follow the FLOPs unit."""
         if isinstance(data, dict) and data.get("flops_unit") in DEFAULT_LAMBDA:
             start, end = DEFAULT_LAMBDA[data["flops_unit"]]
-            data = {"lambda_start": start, "lambda_end": end, **data}
+            lr_start, lr_end = DEFAULT_LR_ARCH[data["flops_unit"]]
+            data = {"lambda_start": start, "lambda_end": end,
+                    "lr_arch_start": lr_start, "lr_arch_end": lr_end, **data}  # fmt: skip
         return data
 
     def space(self) -> SearchSpace:

@@ -4,9 +4,9 @@
 (four candidates of very different cost on every layer, all four fusions) at 64 x 64 with a
 budget of 40 % of that supernet, for :data:`DEMO_STEPS` steps. At this size the paper's hinge
 in absolute GFLOPs would be about 64 times weaker than at 512 x 512, so the demo measures the
-excess in units of the budget (``flops_unit: budget``) with lambda 10 -> 100 and a larger
-architecture learning rate (0.05 -> 0.002), so that the expected FLOPs reach the budget within
-the run. Everything else is the paper's default.
+excess in units of the budget (``flops_unit: budget``, the default) with lambda 10 -> 100 and
+the default architecture learning rate (0.05 -> 0.002), so that the expected FLOPs reach the
+budget within the run. Everything else is the paper's default.
 
 Example:
     >>> from archtools.search.config import build_search_config
@@ -40,8 +40,6 @@ DEMO_SETTINGS: dict[str, Any] = {
     "flops_unit": "budget",
     "lambda_start": 10.0,
     "lambda_end": 100.0,
-    "lr_arch_start": 0.05,
-    "lr_arch_end": 0.002,
     "eps_end": 0.01,
     "checkpoint_every": 20,
     "num_threads": 1,

@@ -11,7 +11,9 @@ Kinds: ``constant`` (always ``start``), ``linear``, ``cosine`` (half a cosine, a
 Defaults (SPEC section 9): lambda linear, 10 -> 100 on the hinge in units of the budget
 (``flops_unit: budget``, the default) and the paper's 0.1 -> 1 on the hinge in GFLOPs
 (``flops_unit: gflops``) (:data:`DEFAULT_LAMBDA`; why in :mod:`archtools.search.objective`);
-architecture lr cosine 1e-2 -> 1e-4; eps
+architecture lr cosine 0.05 -> 0.002 with the budget unit, the paper's 1e-2 -> 1e-4 with the
+GFLOPs unit (:data:`DEFAULT_LR_ARCH`: AdamW moves an alpha by about its learning rate per
+step, and the paper's rate leaves a 200-step search 20 % over its budget); eps
 exponential 0.1 -> 1e-3 for the polarized gate (start from the paper, end chosen here); the
 Gumbel temperature exponential 5 -> 0.5 (FBNet starts at 5; the end is chosen here).
 
@@ -36,6 +38,10 @@ from archtools.errors import ArchtoolsError
 
 DEFAULT_LAMBDA: dict[str, tuple[float, float]] = {"budget": (10.0, 100.0), "gflops": (0.1, 1.0)}
 """Default (start, end) of lambda for each FLOPs unit of the hinge."""
+DEFAULT_LR_ARCH: dict[str, tuple[float, float]] = {"budget": (0.05, 0.002), "gflops": (1e-2, 1e-4)}
+"""Default (start, end) of the architecture learning rate for each FLOPs unit: the paper's
+(SPEC section 9) with its hinge in GFLOPs; a larger one with the hinge in budgets, so that a
+short search reaches its budget (README "FLOPs budgets that bind", measured there)."""
 
 ScheduleKind = Literal["constant", "linear", "cosine", "exponential", "logcosine"]
 SCHEDULE_KINDS: tuple[str, ...] = get_args(ScheduleKind)

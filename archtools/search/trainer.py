@@ -5,7 +5,7 @@ Each global step ``s``:
 1. **weights**: a train batch, the task loss, AdamW on the network's weights (lr 1e-3);
 2. **architecture**: a validation batch, ``task loss + lambda * ReLU(FLOPs_total - budget)``
    with FLOPs_total the analytic expected FLOPs under the live gate weights and the fusion's
-   Gumbel-softmax sample, AdamW on the alphas (cosine lr 1e-2 -> 1e-4). Only the alphas'
+   Gumbel-softmax sample, AdamW on the alphas (cosine lr, DEFAULT_LR_ARCH). Only the alphas'
    gradients are computed (``torch.autograd.grad``); under DDP only they are averaged.
 
 Both with gradient clipping at norm 1.0 and the config's AMP. After the architecture update,
