@@ -17,6 +17,7 @@ torchinfo, FlopCounterMode's backward) or that force eval mode whatever the modu
 from __future__ import annotations
 
 import importlib.util
+import sys
 
 import pytest
 import torch
@@ -50,8 +51,13 @@ TRAINING = ["fvcore", "deepspeed", "torchinfo", "torch-train", "thop", "ptflops-
 N_PARTS = 19 * len(PROOF_LAYERS) + 6  # + 4 fusions, stem, head
 
 
+def _installed(package: str) -> bool:
+    # a package the runner loaded without its __init__ (calflops) has no __spec__
+    return package in sys.modules or importlib.util.find_spec(package) is not None
+
+
 def _need(dialect: str) -> None:
-    if importlib.util.find_spec(PACKAGE[dialect]) is None:
+    if not _installed(PACKAGE[dialect]):
         pytest.skip(f"{PACKAGE[dialect]} not installed (pip install archtools[counters])")
 
 
