@@ -7,8 +7,8 @@ import pytest
 
 from archtools.data.heatmaps import gaussian_heatmaps
 from archtools.errors import ArchtoolsError
-from archtools.pose.decode import argmax_keypoints, heatmaps_to_keypoints, soft_argmax
 from archtools.geometry import Crop, heatmap_grid
+from archtools.pose.decode import argmax_keypoints, heatmaps_to_keypoints, soft_argmax
 
 SIZES = [(64, 64), (48, 80), (50, 70)]
 
