@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -17,24 +18,57 @@ def test_step_bench_children_in_turn(tmp_path: Path) -> None:
     variants = (("naive", "off"), ("fused", "off"), ("fused", "bf16"))
     extra = {"candidates": ["k3_e1_g3", "skip"]}  # a small space: seconds, not minutes
     res = bs.run_step_bench(
-        sizes=(32,), steps=2, warmup=0, threads=1, variants=variants, batch=2, extra=extra
+        sizes=(32,),
+        steps=2,
+        warmup=0,
+        threads=1,
+        variants=variants,
+        batch=2,
+        extra=extra,
+        repeat=2,
     )
     rows = res["rows"]
-    assert [(r["impl"], r["amp"]) for r in rows] == list(variants)
+    assert [(r["run"], r["impl"], r["amp"]) for r in rows] == [
+        (run, i, a) for run in (1, 2) for i, a in variants
+    ]
     for r in rows:
         assert r["error"] is None and len(r["steps_s"]) == 2 and r["step_s"] > 0
         assert r["process_settings"] == {"retain_freed_memory": sb.RETAIN_FREED_MEMORY}
-    starts = sorted((t, r["kind"]) for r in rows for t in r["starts"])
-    assert [k for _, k in starts] == [r["kind"] for r in rows] * 2
+        assert r["choice"]["impl"] == r["impl"] and r["choice"]["requested"] == r["impl"]
+    for run in (1, 2):  # within a run, the children's steps alternate
+        mine = [r for r in rows if r["run"] == run]
+        starts = sorted((t, r["kind"]) for r in mine for t in r["starts"])
+        assert [k for _, k in starts] == [r["kind"] for r in mine] * 2
     assert set(res["speedups"]) == {"32-off"}
-    off = {r["impl"]: r for r in rows if r["amp"] == "off"}
-    assert res["speedups"]["32-off"]["speedup"] == pytest.approx(
-        off["naive"]["step_s"] / off["fused"]["step_s"]
-    )
+    got = res["speedups"]["32-off"]
+    ratios = []
+    for run in (1, 2):
+        off = {r["impl"]: r for r in rows if r["amp"] == "off" and r["run"] == run}
+        ratio = off["naive"]["step_s"] / off["fused"]["step_s"]
+        assert got["runs"][run - 1]["speedup"] == pytest.approx(ratio)
+        ratios += [ratio, got["runs"][run - 1]["speedup_pairs"]]
+    assert got["lowest"] == pytest.approx(min(ratios))
     out = tmp_path / "r.md"
     bs.write_search_report(None, out, res)
     text = out.read_text()
-    assert "| 32x32 | fused | bf16 |" in text and "AVX2" in text
+    assert "| 2 | 32x32 | fused |" in text and "| bf16 |" in text and "AVX2" in text
+    assert f"**{got['lowest']:.2f}**" in text
+    figures = json.loads(out.with_suffix(".json").read_text())
+    assert figures["impl"]["speedups"]["32-off"]["lowest"] == pytest.approx(got["lowest"])
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [("--sizes", "64,x", "--sizes: 'x'"), ("--sizes", "8", "--sizes: '8'"),
+     ("--amp", "fp8", "--amp: 'fp8'"), ("--repeat", "0", "--repeat")],
+)  # fmt: skip
+def test_bench_search_bad_options(tmp_path: Path, flag: str, value: str, message: str) -> None:
+    cmd = [sys.executable, "-m", "archtools", "bench", "search", "--part", "impl", flag, value,
+           "-o", str(tmp_path / "r.md")]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())  # nothing written
 
 
 def test_bench_search_bad_part(tmp_path: Path) -> None:

@@ -15,12 +15,14 @@ uniform) and at its end (the default budget, 40 % of the supernet).
 
 The implementations (:func:`run_step_bench`): the whole search step of ``archtools search``
 (weights step + architecture step, traces written), ``impl: naive`` against ``impl: fused``, in
-float32 and under bf16 autocast (``amp: bf16``), at 64 x 64 and 128 x 128, batch 8. The four
-children of a size take their steps in turn (one step each, then the next round:
-:func:`archtools.bench.supernet._run_paced`), so a drift of the shared machine reaches all
-alike; each is a fresh interpreter with the process settings of ``archtools search``. A child
-whose step fails (e.g. an implementation that crashes under autocast) reports the error and
-takes no more steps. Figures go to ``reports/bench-search.md``.
+float32 and under bf16 autocast (``amp: bf16``), at the input sizes asked (default 64 x 64 and
+128 x 128), batch 8, as many runs as asked. The children of a size take their steps in turn
+(one step each, then the next round: :func:`archtools.bench.supernet._run_paced`), so a drift
+of the shared machine reaches all alike; each is a fresh interpreter with the process
+settings of ``archtools search``. A child whose step fails (e.g. an implementation that
+crashes under autocast) reports the error and takes no more steps. These figures are what
+``impl: auto`` rests on (:data:`archtools.nn.backend.MEASURED`; this round's are in
+``reports/bench-impl.md``). Figures go to the Markdown report and beside it as JSON.
 
 Example:
     >>> t = expected_targets(64)
@@ -48,6 +50,52 @@ BATCH = 8
 KINDS = ("supernet", "discrete-start", "discrete-budget")
 STEP_VARIANTS = (("naive", "off"), ("fused", "off"), ("naive", "bf16"), ("fused", "bf16"))
 """(impl, amp) of the children of :func:`run_step_bench`."""
+
+
+AMPS = ("off", "bf16")
+"""Autocast modes ``--amp`` takes (fp16 autocast needs CUDA)."""
+
+
+def parse_sizes(text: str) -> tuple[int, ...]:
+    """``--sizes``: comma-separated input sides, each one a search config accepts.
+
+    Example:
+        >>> parse_sizes("64, 96,128")
+        (64, 96, 128)
+
+    Raises:
+        ArchtoolsError: a side that is not an integer in the config's range, or none given.
+    """
+    from archtools.errors import ArchtoolsError
+    from archtools.search.config import MAX_SIZE, MIN_SIZE
+
+    out = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part.isdigit() or not MIN_SIZE <= int(part) <= MAX_SIZE:
+            raise ArchtoolsError(
+                f"--sizes: {part!r} is not an input side in [{MIN_SIZE}, {MAX_SIZE}]"
+            )
+        out.append(int(part))
+    return tuple(dict.fromkeys(out))
+
+
+def parse_amps(text: str) -> tuple[str, ...]:
+    """``--amp``: comma-separated autocast modes among :data:`AMPS`.
+
+    Example:
+        >>> parse_amps("off")
+        ('off',)
+
+    Raises:
+        ArchtoolsError: an unknown mode.
+    """
+    from archtools.errors import ArchtoolsError
+
+    out = tuple(dict.fromkeys(p.strip() for p in text.split(",")))
+    bad = [a for a in out if a not in AMPS]
+    if bad or not out:
+        raise ArchtoolsError(f"--amp: {bad[0] if bad else text!r} is not one of off, bf16")
+    return out
 
 
 def _rss_mib() -> float:
@@ -204,6 +252,7 @@ def _step_child(args: dict[str, Any]) -> dict[str, Any]:
                 error = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
                 continue
             walls.append(time.perf_counter() - t)
+        choice = None if search is None else search.impl.as_dict()
         if search is not None:
             search.lock.release()  # a run releases it at its end; here steps are taken by hand
     timed = walls[args["warmup"] :]
@@ -212,7 +261,7 @@ def _step_child(args: dict[str, Any]) -> dict[str, Any]:
         "device": device, "kind": f"{args['impl']}-{args['amp']}", "threads": args["threads"],
         "step_s": statistics.median(timed) if timed else None, "steps_s": timed,
         "starts": starts, "error": error, "peak_mib": _rss_mib(), "base_mib": base,
-        "process_settings": settings,
+        "process_settings": settings, "choice": choice,
     }  # fmt: skip
     if cuda:
         res["cuda_peak_bytes"] = torch.cuda.max_memory_allocated()
@@ -232,33 +281,47 @@ def run_step_bench(
     variants: tuple[tuple[str, str], ...] = STEP_VARIANTS,
     batch: int = BATCH,
     extra: dict[str, Any] | None = None,
+    repeat: int = 1,
 ) -> dict[str, Any]:
-    """The whole search step, naive against fast, float32 and bf16, children in turn.
+    """The whole search step, naive against fused, float32 and bf16, children in turn.
 
-    ``batch`` and ``extra`` (more config keys, e.g. a restricted ``candidates`` list) are for
-    quick runs; the report's figures use the defaults.
+    ``repeat`` runs the whole set that many times (every size once, then again), each time
+    in fresh children. Per size and autocast the result holds each run's ratio of the
+    median step times (``speedup``) and the median of the ratios of the steps taken one after
+    the other (``speedup_pairs``), and ``lowest``: the lowest of all of them, the figure
+    :data:`archtools.nn.backend.MEASURED` takes. ``batch`` and ``extra`` (more config keys,
+    e.g. a restricted ``candidates`` list) are for quick runs; the report's figures use the
+    defaults.
     """
     from archtools.bench.supernet import _run_paced, cpu_info
 
     threads = threads or (os.cpu_count() or 1)
     rows: list[dict[str, Any]] = []
-    for size in sizes:
-        group = [{"impl": impl, "amp": amp, "size": size, "steps": steps, "warmup": warmup,
-                  "threads": threads, "batch": batch, "extra": extra or {}}
-                 for impl, amp in variants]  # fmt: skip
-        rows += _run_paced(group, _step_child_cmd)
-    ratios = {}
+    for run in range(1, repeat + 1):
+        for size in sizes:
+            group = [{"impl": impl, "amp": amp, "size": size, "steps": steps, "warmup": warmup,
+                      "threads": threads, "batch": batch, "extra": extra or {}}
+                     for impl, amp in variants]  # fmt: skip
+            rows += [{**r, "run": run} for r in _run_paced(group, _step_child_cmd)]
+    ratios: dict[str, dict[str, Any]] = {}
     for size in sizes:
         for amp in dict.fromkeys(a for _, a in variants):
-            by = {r["impl"]: r for r in rows if r["size"] == size and r["amp"] == amp}
-            if {"naive", "fused"} <= set(by) and by["naive"]["step_s"] and by["fused"]["step_s"]:
-                pairs = zip(by["naive"]["steps_s"], by["fused"]["steps_s"], strict=False)
-                ratios[f"{size}-{amp}"] = {
-                    "speedup": by["naive"]["step_s"] / by["fused"]["step_s"],
-                    "speedup_pairs": statistics.median(a / b for a, b in pairs),
-                }
+            runs = []
+            for run in range(1, repeat + 1):
+                by = {r["impl"]: r for r in rows
+                      if (r["size"], r["amp"], r["run"]) == (size, amp, run)}  # fmt: skip
+                timed = {"naive", "fused"} <= set(by)
+                if timed and by["naive"]["step_s"] and by["fused"]["step_s"]:
+                    pairs = zip(by["naive"]["steps_s"], by["fused"]["steps_s"], strict=False)
+                    runs.append({
+                        "speedup": by["naive"]["step_s"] / by["fused"]["step_s"],
+                        "speedup_pairs": statistics.median(a / b for a, b in pairs),
+                    })  # fmt: skip
+            if runs:
+                low = min(min(r["speedup"], r["speedup_pairs"]) for r in runs)
+                ratios[f"{size}-{amp}"] = {**runs[0], "runs": runs, "lowest": low}
     return {"rows": rows, "speedups": ratios, "steps": steps, "warmup": warmup, "batch": batch,
-            "threads": threads, "cpu": cpu_info()}  # fmt: skip
+            "threads": threads, "cpu": cpu_info(), "repeat": repeat}  # fmt: skip
 
 
 def step_report_lines(res: dict[str, Any]) -> list[str]:
@@ -269,26 +332,41 @@ def step_report_lines(res: dict[str, Any]) -> list[str]:
         "## The whole search step: fused against naive, float32 and bf16",
         "",
         f"`archtools bench search --part impl`: {cpu_line(res['cpu'])}; {res['threads']} torch "
-        f"threads; batch {res.get('batch', BATCH)}; median of {res['steps']} timed steps after "
-        f"{res['warmup']} "
-        "warm-up; a step is `Search.train_step` (weights step + architecture step, traces "
-        "written), the children of a size taking their steps in turn, with the process "
+        f"threads; batch {res.get('batch', BATCH)}; {res.get('repeat', 1)} run(s), each the "
+        f"median of {res['steps']} timed steps after {res['warmup']} "
+        "warm-up per child; a step is `Search.train_step` (weights step + architecture step, "
+        "traces written), the children of a size taking their steps in turn, with the process "
         "settings of `archtools search`.",
         "",
-        "| input | impl | amp | s / step | peak RSS (MiB) | error |",
-        "|---|---|---|---|---|---|",
+        "| run | input | impl | native kernels | amp | s / step (median) | steps (s) "
+        "| peak RSS (MiB) | error |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         t = "-" if r["step_s"] is None else f"{r['step_s']:.3f}"
-        lines.append(f"| {r['size']}x{r['size']} | {r['impl']} | {r['amp']} | {t} | "
-                     f"{r['peak_mib']:.0f} | {r['error'] or ''} |")  # fmt: skip
+        each = ", ".join(f"{x:.2f}" for x in r.get("steps_s", []))
+        native = (r.get("choice") or {}).get("native")
+        on = "-" if native is None else ("yes" if native else "no")
+        err = r["error"] or ""
+        lines.append(f"| {r.get('run', 1)} | {r['size']}x{r['size']} | {r['impl']} | {on} "
+                     f"| {r['amp']} | {t} | {each} | {r['peak_mib']:.0f} | {err} |")  # fmt: skip
     lines.append("")
+    lines += [
+        "Naive / fused per input and autocast: each run's ratio of the median step times, "
+        "then (in brackets) the median ratio of the steps taken one after the other; "
+        "**lowest** is the lowest of them all, the figure `auto` takes "
+        "(`archtools.nn.backend.MEASURED`): fused is faster where it is above 1.",
+        "",
+        "| input | amp | runs: ratio (paired) | lowest | faster |",
+        "|---|---|---|---|---|",
+    ]
     for key, v in res["speedups"].items():
         size, amp = key.split("-")
-        lines.append(
-            f"- {size}x{size}, amp {amp}: naive / fused **{v['speedup']:.2f}** (median "
-            f"ratio of the steps taken one after the other: {v['speedup_pairs']:.2f})"
-        )
+        runs = v.get("runs", [v])
+        each = "; ".join(f"{r['speedup']:.2f} ({r['speedup_pairs']:.2f})" for r in runs)
+        low = v.get("lowest", min(v["speedup"], v["speedup_pairs"]))
+        faster = "fused" if low > 1 else "naive"
+        lines.append(f"| {size}x{size} | {amp} | {each} | **{low:.2f}** | {faster} |")
     lines.append("")
     return lines
 
@@ -297,7 +375,8 @@ def write_search_report(
     res: dict[str, Any] | None, path: str | Path, step: dict[str, Any] | None = None
 ) -> None:
     """Write the Markdown report: the discrete comparison (``res``), the implementations
-    (``step``: :func:`run_step_bench`), or both."""
+    (``step``: :func:`run_step_bench`), or both; the figures beside it as JSON (the same
+    name, ``.json``)."""
     from archtools.bench.flops import machine_line
 
     lines = [
@@ -310,6 +389,8 @@ def write_search_report(
         lines += step_report_lines(step)
     if res is not None:
         lines += _discrete_lines(res)
+    figures = {"impl": step, "discrete": res}
+    atomic_write_text(Path(path).with_suffix(".json"), json.dumps(figures, indent=1) + "\n")
     atomic_write_text(path, "\n".join(lines))
 
 

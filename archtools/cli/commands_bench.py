@@ -107,21 +107,44 @@ def bench_search(
     threads: int | None = typer.Option(
         None, "--threads", help="torch threads (default: 1 for discrete, all CPUs for impl)."
     ),
+    sizes: str = typer.Option(
+        "64,128", "--sizes", help="Input sides to time, comma-separated (square inputs)."
+    ),
+    amp: str = typer.Option(
+        "off,bf16", "--amp", help="impl: the autocast modes to time, comma-separated (off, bf16)."
+    ),
+    repeat: int = typer.Option(
+        1, "--repeat", help="impl: run the whole set this many times (fresh children each)."
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
-    """Search step at 64x64 and 128x128 (batch 8): fast vs naive, float32 and bf16; vs discrete."""
-    from archtools.bench.search import run_search_bench, run_step_bench, write_search_report
+    """Search step (batch 8): fused vs naive, float32 and bf16, per input size; vs discrete.
+
+    The impl part's figures are what `auto` rests on (archtools.nn.backend.MEASURED).
+    """
+    from archtools.bench.search import (
+        parse_amps,
+        parse_sizes,
+        run_search_bench,
+        run_step_bench,
+        write_search_report,
+    )
     from archtools.errors import ArchtoolsError
 
     if part not in ("impl", "discrete", "all"):
         raise ArchtoolsError(f"--part must be impl, discrete or all, got {part!r}")
-    if steps < 1 or warmup < 0:
-        raise ArchtoolsError(f"--steps must be >= 1 and --warmup >= 0, got {steps} and {warmup}")
+    if steps < 1 or warmup < 0 or repeat < 1:
+        raise ArchtoolsError(
+            f"--steps and --repeat must be >= 1 and --warmup >= 0, got {steps}, {repeat} and "
+            f"{warmup}"
+        )
+    side, amps = parse_sizes(sizes), parse_amps(amp)
     step, res = None, None
     if part != "discrete":
-        step = run_step_bench(steps=steps, warmup=warmup, threads=threads)
+        variants = tuple((impl, a) for a in amps for impl in ("naive", "fused"))
+        step = run_step_bench(side, steps, warmup, threads, variants, repeat=repeat)
     if part != "impl":
-        res = run_search_bench(steps=steps, warmup=warmup, threads=threads or 1)
+        res = run_search_bench(side, steps=steps, warmup=warmup, threads=threads or 1)
     write_search_report(res, out, step)
     cols = ["input", "network", "amp", "s/step", "peak MiB"]
     rows = [[r["size"], f"supernet {r['impl']}", r["amp"], r["step_s"], r["peak_mib"]]
