@@ -201,3 +201,21 @@ def test_cuda_settings_are_left_alone_off_cuda() -> None:
     cfg = build_search_config({"cudnn_benchmark": not before[0], "matmul_precision": "medium"})
     apply_cuda_settings(cfg, torch.device("cpu"))
     assert (torch.backends.cudnn.benchmark, torch.get_float32_matmul_precision()) == before
+
+
+@pytest.mark.parametrize(("size", "amp"), [(32, "off"), (128, "off"), (128, "bf16")])
+def test_auto_impl_is_chosen_for_the_runs_size_and_amp(
+    tmp_path: Path, size: int, amp: str
+) -> None:
+    from archtools.nn.backend import choose_impl
+
+    cfg = build_search_config({**TINY, "height": size, "width": size, "steps": 1, "amp": amp})
+    search = Search(cfg, tmp_path / "run")
+    try:
+        expected = choose_impl("cpu", torch.float32, "auto", cfg.activations,
+                               size=(size, size), amp=amp)  # fmt: skip
+        assert search.impl == expected  # the same rule, given this run's size and autocast
+        assert search.supernet.impl == expected.impl
+        assert f"amp {amp}" in search.impl.reason
+    finally:
+        search.lock.release()

@@ -147,7 +147,8 @@ def search(
         None,
         "--impl",
         help="Supernet implementation: auto (default: archtools.nn.backend.choose_impl picks "
-        "for the device), fused or naive.",
+        "what was measured faster for the device, CPU, input size and amp; run.json says "
+        "why), fused or naive.",
     ),
     convention: str | None = typer.Option(
         None, "--convention", "-c", help=CONVENTION_HELP + " Counts the budget and the hinge."

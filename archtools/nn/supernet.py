@@ -89,7 +89,8 @@ class Supernet(nn.Module):
         alpha_init: initial value of every architecture parameter.
         impl: an :class:`~archtools.nn.backend.ImplChoice` (what the training loop passes,
             from :func:`~archtools.nn.backend.choose_impl`), or ``auto`` (default: chosen
-            here for ``device``), ``naive`` (every candidate run on its own) or ``fused``
+            here for ``device``, for an input size not known: fused only where it was
+            measured faster at every size), ``naive`` (every candidate run on its own) or ``fused``
             (alias ``fast``: :mod:`archtools.nn.fused`, the same function fused).
         activations: what the fused layers keep for the backward pass (``lean``, the
             default, ``all``, ``auto`` or ``none``: :mod:`archtools.nn.fused.layer`).

@@ -215,7 +215,8 @@ class SearchConfig(RunConfig):
     impl: Literal["auto", "naive", "fused"] = Field(
         "auto",
         description="supernet implementation: auto (archtools.nn.backend.choose_impl: fused "
-        "only where measured faster), naive, or fused (alias fast)",
+        "only where measured faster, for this CPU, input size and amp), naive, or fused "
+        "(alias fast)",
     )
     memory_limit_gb: float | None = Field(
         None,

@@ -164,10 +164,10 @@ class Search(RunLoop):
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
-        # the parameters' dtype (float32, also under AMP: the lean path's native kernels run in
-        # float32 inside autocast; one smoke run of `archtools bench search --part impl` under
-        # bf16 on an AVX2 EPYC: fused 14.8 s against naive 106 s per step at 32x32, batch 8)
-        self.impl = choose_impl(rt.device, torch.float32, cfg.impl, cfg.activations)
+        # the parameters' dtype is float32, also under AMP (the lean path's native kernels run
+        # in float32 inside autocast); the measurements depend on the input size and autocast
+        self.impl = choose_impl(rt.device, torch.float32, cfg.impl, cfg.activations,
+                                size=(cfg.height, cfg.width), amp=rt.amp)  # fmt: skip
         # refused here, before the first step, when the batch cannot fit the device's memory
         self.memory_plan = plan_for_run(cfg, rt.device, rt.amp, self.impl.impl)
         sn = Supernet(
