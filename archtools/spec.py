@@ -38,7 +38,7 @@ from __future__ import annotations
 import difflib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Final
 
@@ -426,6 +426,24 @@ def load_spec(path: str | os.PathLike[str]) -> ArchSpec:
         archtools.errors.ArchtoolsError: /nonexistent/a.json: cannot read spec: file not found
     """
     return loads_spec(read_text_file(path, "spec"), source=str(Path(path)))
+
+
+def validate_files(paths: Sequence[str | os.PathLike[str]]) -> list[dict[str, Any]]:
+    """Check each spec file: one ``{path, valid, error, id}`` record per file, in order.
+
+    Example:
+        >>> validate_files(["/nonexistent/a.json"])[0]["error"]
+        '/nonexistent/a.json: cannot read spec: file not found'
+    """
+    results: list[dict[str, Any]] = []
+    for p in paths:
+        try:
+            cid: str | None = load_spec(p).compact_id()
+            err: str | None = None
+        except ArchtoolsError as exc:
+            cid, err = None, str(exc)
+        results.append({"path": str(p), "valid": err is None, "error": err, "id": cid})
+    return results
 
 
 def spec_to_dict(spec: ArchSpec) -> dict[str, Any]:

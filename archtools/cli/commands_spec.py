@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import typer
 
@@ -39,6 +38,7 @@ from archtools.spec import (
     spec_from_id,
     spec_schema,
     spec_to_dict,
+    validate_files,
 )
 
 app = typer.Typer()
@@ -70,19 +70,6 @@ def _write_or_print(text: str, output: Path | None) -> None:
         atomic_write_text(output, text)
         if str(output) != "-":
             typer.echo(f"wrote {output}", err=True)
-
-
-def validate_files(paths: list[Path]) -> list[dict[str, Any]]:
-    """Check each spec file; one ``{path, valid, error, id}`` record per file."""
-    results: list[dict[str, Any]] = []
-    for p in paths:
-        try:
-            cid: str | None = load_spec(p).compact_id()
-            err: str | None = None
-        except ArchtoolsError as exc:
-            cid, err = None, str(exc)
-        results.append({"path": str(p), "valid": err is None, "error": err, "id": cid})
-    return results
 
 
 @app.command("validate")

@@ -41,6 +41,7 @@ _EXPORTS = {
     "TrainResult": "train",
     "train_network": "train",
     "run_demo_search": "demo",
+    "run_demo": "demo",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -17,14 +17,25 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from archtools.search.config import build_search_config
 from archtools.search.rundir import clear_run
-from archtools.search.trainer import SearchResult, run_search
 
-__all__ = ["DEMO_CANDIDATES", "DEMO_SETTINGS", "DEMO_STEPS", "clear_run", "run_demo_search"]
+if TYPE_CHECKING:  # the trainer (and torch) load when a search runs, not for the tour's tables
+    from archtools.search.trainer import SearchResult
+
+__all__ = [
+    "DEMO_CANDIDATES",
+    "DEMO_PRESETS",
+    "DEMO_SETTINGS",
+    "DEMO_STEPS",
+    "clear_run",
+    "run_demo",
+    "run_demo_search",
+]
 
 DEMO_CANDIDATES = ("k3_e1_g3", "k3_e3_g5", "k5_e6_g3", "skip")
 """Cheap, middle and dear blocks, and skip: a space where the budget forces real choices."""
@@ -73,9 +84,78 @@ def run_demo_search(
     Returns:
         The search result (``result.summary`` is ``run.json``).
     """
+    from archtools.search.trainer import run_search
+
     cfg = build_search_config(
         DEMO_SETTINGS,
         {"steps": steps, "gate": gate, "seed": seed, "progress": progress, **overrides},
         source="demo",
     )
     return run_search(cfg, out_dir, restart=overwrite)
+
+
+DEMO_PRESETS = ("linemod", "speedplus")
+"""The presets the tour tabulates and verifies."""
+
+
+def run_demo(
+    reports: str | Path = "reports",
+    runs: str | Path = "runs",
+    *,
+    verify: bool = True,
+    search: bool = True,
+    say: Callable[[str], None] = print,
+) -> None:
+    """The README's main job (``archtools demo``): a tour of the space, then the demo search.
+
+    In order: the space's exact size; the tables verified against fvcore at both presets
+    (one trace per preset of a network holding every candidate), when ``verify``; the space
+    report ``reports/fpgnas-v1.md`` with the per-layer FLOPs tables as CSV in
+    ``reports/tables``; then, when ``search``, :func:`run_demo_search` into ``runs/demo`` and
+    its report into ``reports/demo-search``. Each step says what it did through ``say``.
+
+    Raises:
+        ArchtoolsFailure: the analytic tables disagree with fvcore (nothing is written).
+    """
+    import time
+
+    from archtools.budget import budget_report_section
+    from archtools.errors import ArchtoolsFailure
+    from archtools.flops.report import space_report_markdown, write_space_tables
+    from archtools.io import atomic_write_text
+    from archtools.space import SearchSpace, get_preset
+
+    reports, runs = Path(reports), Path(runs)
+    sp = SearchSpace.full()
+    say(f"fpgnas-v1 search space: {sp.size()} architectures (log10 = {sp.log10_size():.4f})")
+    verified: dict[str, str] = {}
+    if verify:
+        from archtools.verify import verify_space
+
+        for name in DEMO_PRESETS:
+            p = get_preset(name)
+            t = time.perf_counter()
+            rep = verify_space(p.height, p.width, p.keypoints)
+            say(f"verify {name}: {rep.summary()} [{time.perf_counter() - t:.1f} s]")
+            verified[name] = rep.summary()
+            if not rep.ok:
+                raise ArchtoolsFailure(
+                    f"analytic table disagrees with fvcore at {name}: {rep.mismatches[0]}"
+                )
+    p = get_preset("linemod")
+    extra = [budget_report_section(p.height, p.width)]
+    report = reports / "fpgnas-v1.md"
+    atomic_write_text(report, space_report_markdown(DEMO_PRESETS, verified, extra))
+    tables = write_space_tables(reports / "tables", DEMO_PRESETS)
+    say(f"wrote {report} and {len(tables)} CSV tables in {reports / 'tables'}")
+    if not search:
+        return
+    from archtools.analysis.report import write_report
+
+    run_dir = runs / "demo"
+    t = time.perf_counter()
+    run_demo_search(run_dir)
+    say(f"demo search written to {run_dir} [{time.perf_counter() - t:.1f} s]")
+    out = reports / "demo-search"
+    write_report([run_dir], out)
+    say(f"report of the demo search written to {out}")
