@@ -99,7 +99,7 @@ def bench_search(
     part: str = typer.Option(
         "all",
         "--part",
-        help="impl: the whole search step, fast against naive, float32 and bf16 (children in "
+        help="impl: the whole search step, fused against naive, float32 and bf16 (children in "
         "turn); discrete: the naive supernet step against discrete networks; all: both.",
     ),
     steps: int = typer.Option(2, "--steps", help="Timed steps per configuration."),
