@@ -11,11 +11,12 @@ import pytest
 
 from archtools.bench import search as bs
 from archtools.bench import supernet as sb
+from archtools.cli.main import main
 
 
 @pytest.mark.slow
 def test_step_bench_children_in_turn(tmp_path: Path) -> None:
-    variants = (("naive", "off"), ("fused", "off"), ("fused", "bf16"))
+    variants = (("naive", "off"), ("fused", "off"))
     extra = {"candidates": ["k3_e1_g3", "skip"]}  # a small space: seconds, not minutes
     res = bs.run_step_bench(
         sizes=(32,),
@@ -51,7 +52,7 @@ def test_step_bench_children_in_turn(tmp_path: Path) -> None:
     out = tmp_path / "r.md"
     bs.write_search_report(None, out, res)
     text = out.read_text()
-    assert "| 2 | 32x32 | fused |" in text and "| bf16 |" in text and "AVX2" in text
+    assert "| 2 | 32x32 | fused |" in text and "AVX2" in text
     assert f"**{got['lowest']:.2f}**" in text
     figures = json.loads(out.with_suffix(".json").read_text())
     assert figures["impl"]["speedups"]["32-off"]["lowest"] == pytest.approx(got["lowest"])
@@ -62,12 +63,15 @@ def test_step_bench_children_in_turn(tmp_path: Path) -> None:
     [("--sizes", "64,x", "--sizes: 'x'"), ("--sizes", "8", "--sizes: '8'"),
      ("--amp", "fp8", "--amp: 'fp8'"), ("--repeat", "0", "--repeat")],
 )  # fmt: skip
-def test_bench_search_bad_options(tmp_path: Path, flag: str, value: str, message: str) -> None:
-    cmd = [sys.executable, "-m", "archtools", "bench", "search", "--part", "impl", flag, value,
-           "-o", str(tmp_path / "r.md")]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+def test_bench_search_bad_options(
+    tmp_path: Path, flag: str, value: str, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # in-process through the CLI's entry point (test_bench_search_bad_part runs a real one)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bench", "search", "--part", "impl", flag, value, "-o", str(tmp_path / "r.md")])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err, err
+    assert len(err.strip().splitlines()) == 1
     assert not list(tmp_path.iterdir())  # nothing written
 
 

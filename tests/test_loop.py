@@ -204,9 +204,7 @@ def test_cuda_settings_are_left_alone_off_cuda() -> None:
 
 
 @pytest.mark.parametrize(("size", "amp"), [(32, "off"), (128, "off"), (128, "bf16")])
-def test_auto_impl_is_chosen_for_the_runs_size_and_amp(
-    tmp_path: Path, size: int, amp: str
-) -> None:
+def test_auto_impl_is_chosen_for_the_runs_size_and_amp(tmp_path: Path, size: int, amp: str) -> None:
     from archtools.nn.backend import choose_impl
 
     cfg = build_search_config({**TINY, "height": size, "width": size, "steps": 1, "amp": amp})
