@@ -163,7 +163,7 @@ def test_measurement_table_is_complete_and_each_row_is_in_its_report() -> None:
         text = "".join((root / r).read_text() for r in reports)
         assert f"{m.speedup:.2f}" in text, (m, reports)  # the figure is the report's
         # where the bench wrote its figures beside the report, the row is their lowest ratio
-        lows = []
+        lows, all_runs = [], []
         for r in reports:
             figures = root / Path(r).with_suffix(".json")
             if figures.is_file():
@@ -171,8 +171,12 @@ def test_measurement_table_is_complete_and_each_row_is_in_its_report() -> None:
                 if got is not None:
                     runs = got.get("runs", [got])
                     lows += [min(x["speedup"], x["speedup_pairs"]) for x in runs]
+                    all_runs += runs
         if lows:
             assert round(min(lows), 2) == m.speedup, (m, lows)
+            # and the figure's range is the runs' range (ratios and paired ratios)
+            highs = [max(x["speedup"], x["speedup_pairs"]) for x in all_runs]
+            assert m.figure.startswith(f"{min(lows):.2f}-{max(highs):.2f}x"), (m, highs)
 
 
 def test_config_accepts_the_impl_names() -> None:

@@ -94,7 +94,7 @@ def parse_amps(text: str) -> tuple[str, ...]:
     out = tuple(dict.fromkeys(p.strip() for p in text.split(",")))
     bad = [a for a in out if a not in AMPS]
     if bad or not out:
-        raise ArchtoolsError(f"--amp: {bad[0] if bad else text!r} is not one of off, bf16")
+        raise ArchtoolsError(f"--amp: {bad[0] if bad else text!r} is not one of {', '.join(AMPS)}")
     return out
 
 

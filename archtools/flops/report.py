@@ -18,7 +18,7 @@ from archtools.flops.conventions import GFLOP
 from archtools.flops.tables import SpaceCosts, space_costs
 from archtools.io import atomic_write_text
 from archtools.space.candidates import CANDIDATE_NAMES, FUSION_NAMES
-from archtools.space.macro import SPACE_ID, get_preset
+from archtools.space.macro import PRESETS, SPACE_ID, get_preset
 from archtools.space.searchspace import SearchSpace
 
 
@@ -77,7 +77,7 @@ def _preset_section(name: str, sc: SpaceCosts) -> list[str]:
 
 
 def space_report_markdown(
-    presets: Sequence[str] = ("linemod", "speedplus"),
+    presets: Sequence[str] = tuple(PRESETS),
     verified: dict[str, str] | None = None,
     extra_sections: Sequence[str] = (),
 ) -> str:

@@ -177,10 +177,8 @@ def measured_verdict(
     if not rows:
         return Verdict(False, None, "fused not measured")
     if size is None:
-        worst = min(rows, key=lambda m: m.speedup)
-        if worst.speedup <= 1.0:
-            return Verdict(False, worst, f"fused measured {worst.figure} at {_px(worst.size)}")
-        return Verdict(True, worst, f"fused measured {worst.figure} at {_px(worst.size)}")
+        m = min(rows, key=lambda m: m.speedup)
+        return Verdict(m.speedup > 1.0, m, f"fused measured {m.figure} at {_px(m.size)}")
     side = _side(size)
     slower = [m for m in rows if m.size <= side and m.speedup <= 1.0]
     if slower:
@@ -266,14 +264,14 @@ def choose_impl(
     device but the CPU), naive; on the CPU, fused where the fused path was measured faster
     than naive for this CPU's feature set (with the native kernels where they can run:
     float32 and a C compiler; without them otherwise), under the run's autocast (``amp``),
-    at the run's input ``size``: inside the range of sizes measured faster, and below every
-    size measured slower. Naive everywhere else: any other dtype than float32, another
-    ``activations`` mode than ``lean`` (the mode measured), CPUs with neither AVX2 nor
-    AVX-512, and sizes or autocast modes not measured. The figures, all at batch 8 unless
-    the row says otherwise, are in the table and the reports it names; on the AMD EPYC with
-    AVX2 this round measured, the whole search step was faster fused at 64x64 and 96x96 and
-    slower at 128x128 and above, so ``auto`` picks naive there in float32 (and fused under
-    bf16, where naive is 5-9x slower).
+    at the run's input ``size``, as :func:`measured_verdict` reads the table. Naive
+    everywhere else: any other dtype than float32, another ``activations`` mode than
+    ``lean`` (the mode measured), CPUs with neither AVX2 nor AVX-512, and sizes or autocast
+    modes not measured. The figures, all at batch 8 unless the row says otherwise, are in
+    the table and the reports it names; on the AMD EPYC with AVX2 this round measured, the
+    whole search step was faster fused at 64x64 and 96x96 and not at 112x112 and above, so
+    ``auto`` picks naive from 112x112 in float32 (and fused under bf16 up to 128x128, where
+    naive is 5-9x slower).
 
     ``naive`` and ``fused`` (alias ``fast``) are taken as requested; a fused choice still
     runs native kernels only where they can.

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 from archtools.search.config import build_search_config
 from archtools.search.rundir import clear_run
+from archtools.space.macro import DEFAULT_PRESET, PRESETS
 
 if TYPE_CHECKING:  # the trainer (and torch) load when a search runs, not for the tour's tables
     from archtools.search.trainer import SearchResult
@@ -94,8 +95,8 @@ def run_demo_search(
     return run_search(cfg, out_dir, restart=overwrite)
 
 
-DEMO_PRESETS = ("linemod", "speedplus")
-"""The presets the tour tabulates and verifies."""
+DEMO_PRESETS = tuple(PRESETS)
+"""The presets the tour tabulates and verifies: all of them."""
 
 
 def run_demo(
@@ -142,7 +143,7 @@ def run_demo(
                 raise ArchtoolsFailure(
                     f"analytic table disagrees with fvcore at {name}: {rep.mismatches[0]}"
                 )
-    p = get_preset("linemod")
+    p = get_preset(DEFAULT_PRESET)
     extra = [budget_report_section(p.height, p.width)]
     report = reports / "fpgnas-v1.md"
     atomic_write_text(report, space_report_markdown(DEMO_PRESETS, verified, extra))

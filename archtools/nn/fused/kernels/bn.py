@@ -110,6 +110,22 @@ def check_ends(ends: object, fn: str, width: int) -> Tensor:
     return e
 
 
+def check_projection(
+    mult: object, weight: object, ends: object, r: int, c: int, fn: str, prefix: str = ""
+) -> tuple[Tensor, Tensor, Tensor, int, int]:
+    """A segmented projection's per-sample factor (n, C), weights (q, C) and column ends,
+    checked and contiguous, with the sample count ``n`` and rows per sample of ``r`` rows.
+
+    ``prefix`` starts the argument names in the errors (``"proj "``: the fused backward's
+    ``proj`` tuple).
+    """
+    m = check(mult, f"{prefix}mult", fn, shape=(None, c), contiguous=False).contiguous()
+    n = int(m.shape[0])
+    hw = samples_of(r, n, fn)
+    w = check(weight, f"{prefix}weight", fn, shape=(None, c), contiguous=False).contiguous()
+    return m, w, check_ends(ends, fn, c), n, hw
+
+
 def bn_silu_backward(
     ga: Tensor | None,
     rows: Tensor,
@@ -169,11 +185,7 @@ def bn_silu_backward(
         ga = check(ga, "ga", fn, shape=(r, c))
     else:
         gz2_, weight_, ends_, mult_, gpool_ = proj
-        mult = check(mult_, "proj mult", fn, shape=(None, c), contiguous=False).contiguous()
-        n = int(mult.shape[0])
-        hw = samples_of(r, n, fn)
-        weight = check(weight_, "proj weight", fn, shape=(None, c), contiguous=False).contiguous()
-        ends = check_ends(ends_, fn, c)
+        mult, weight, ends, n, hw = check_projection(mult_, weight_, ends_, r, c, fn, "proj ")
         nseg, q = int(ends.shape[0]), int(weight.shape[0])
         gz2 = check(gz2_, "proj gz2", fn, shape=(r, nseg * q))
         gpool = check(gpool_, "proj gpool", fn, shape=(n, c), contiguous=False).contiguous()

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from archtools.errors import ArchtoolsError
 from archtools.nn.fused.kernels._lib import _seconds, check, check_status, lib_or_raise, par, vec
-from archtools.nn.fused.kernels.bn import _rows, check_ends, samples_of
+from archtools.nn.fused.kernels.bn import _rows, check_ends, check_projection, samples_of
 
 
 def proj_forward(
@@ -47,11 +47,7 @@ def proj_forward(
     fn = "proj_forward"
     rows, r, c = _rows(rows, "rows", fn)
     sc, sh = vec(scale, "scale", fn, c), vec(shift, "shift", fn, c)
-    m = check(mult, "mult", fn, shape=(None, c), contiguous=False).contiguous()
-    n = int(m.shape[0])
-    hw = samples_of(r, n, fn)
-    w = check(weight, "weight", fn, shape=(None, c), contiguous=False).contiguous()
-    e = check_ends(ends, fn, c)
+    m, w, e, _, hw = check_projection(mult, weight, ends, r, c, fn)
     q, nseg = int(w.shape[0]), int(e.shape[0])
     add = out is not None
     res = check(out, "out", fn, shape=(r, nseg * q)) if out is not None else None
