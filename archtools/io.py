@@ -337,11 +337,13 @@ def _digits(value: int) -> int:
     return d + 1 if v >= 10**d else d
 
 
-def loads_json(text: str, source: str | None = None) -> Any:
+def loads_json(text: str, source: str | None = None, *, constants: bool = False) -> Any:
     """Strict, bounded JSON: one line naming ``source`` (and line:column) for every fault.
 
-    Refused besides malformed JSON: duplicate keys, ``NaN``/``Infinity``, integers of more
-    than :data:`MAX_INT_DIGITS` digits and nesting deeper than :data:`MAX_JSON_DEPTH`.
+    Refused besides malformed JSON: duplicate keys, ``NaN``/``Infinity`` (unless
+    ``constants``: annotation readers take them and name the entry that must be finite),
+    integers of more than :data:`MAX_INT_DIGITS` digits and nesting deeper than
+    :data:`MAX_JSON_DEPTH`.
 
     Example:
         >>> loads_json('{"a": [1, 2]}')
@@ -356,7 +358,7 @@ def loads_json(text: str, source: str | None = None) -> Any:
         obj = json.loads(
             text,
             object_pairs_hook=_no_duplicate_keys,
-            parse_constant=_no_constant,
+            parse_constant=float if constants else _no_constant,
             parse_int=_bounded_int,
         )
     except json.JSONDecodeError as exc:

@@ -23,7 +23,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 from collections.abc import Sequence
@@ -45,7 +44,13 @@ from archtools.analysis.report_sections import (
 from archtools.analysis.sources import Source, load_source
 from archtools.errors import ArchtoolsError
 from archtools.flops import get_convention
-from archtools.io import atomic_write_bytes, atomic_write_text, ensure_dir
+from archtools.io import (
+    atomic_write_bytes,
+    atomic_write_text,
+    ensure_dir,
+    loads_json,
+    read_text_file,
+)
 from archtools.space import SearchSpace
 from archtools.space.macro import SPACE_ID
 
@@ -98,10 +103,12 @@ def build_report(
         raise ArchtoolsError("a report needs at least one run or spec")
     eval_data = None
     if eval_path is not None:
+        # the bounds of specs (size cap, nesting, integer length); refusals name the file
         try:
-            eval_data = json.loads(Path(eval_path).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise ArchtoolsError(f"cannot read eval results: {exc}", where=str(eval_path)) from None
+            eval_data = loads_json(read_text_file(eval_path, "eval results"), str(eval_path))
+        except ArchtoolsError as exc:
+            message = exc.message.removeprefix("cannot read eval results: ")
+            raise ArchtoolsError(f"cannot read eval results: {message}", where=exc.where) from None
     doc = Document(title or f"archtools report: {', '.join(s.label for s in sources)}")
     sp = SearchSpace.full()
     used = sorted({s.convention for s in [*sources, *([compare] if compare else [])]})

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from archtools.errors import ArchtoolsError
+from archtools.io import loads_json, read_text_file
 
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -147,18 +148,28 @@ class JsonDoc:
 
 
 def load_json(path: str | os.PathLike[str], what: str = "annotation file") -> JsonDoc:
-    """Parse a JSON file; a missing file or a syntax error is an :class:`ArchtoolsError`."""
+    """Parse a JSON file with the bounds of specs; every refusal names the file.
+
+    Only a regular file is read, up to :func:`~archtools.io.max_read_bytes` (64 MiB unless
+    ``$ARCHTOOLS_MAX_SPEC_BYTES`` says), strictly and with nesting and integer length bounded
+    (:func:`~archtools.io.loads_json`: duplicate keys, ``NaN``, more than
+    :data:`~archtools.io.MAX_INT_DIGITS` digits, deeper than
+    :data:`~archtools.io.MAX_JSON_DEPTH` levels are refused).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "scene_gt.json"
+        >>> _ = p.write_text("[" * 100 + "]" * 100)
+        >>> try:
+        ...     load_json(p)
+        ... except ArchtoolsError as err:
+        ...     print(err.where.endswith("scene_gt.json: $[0][0][0][0][0][0][0][0][0]...[0]"))
+        True
+    """
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise ArchtoolsError(f"{what} not found", where=str(p))
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        where = f"{p}:{exc.lineno}:{exc.colno}"
-        raise ArchtoolsError(f"invalid JSON: {exc.msg}", where=where) from None
-    except UnicodeDecodeError:
-        raise ArchtoolsError("not a UTF-8 text file", where=str(p)) from None
-    return JsonDoc(str(p), data)
+    return JsonDoc(str(p), loads_json(read_text_file(p, what), str(p), constants=True))
 
 
 def read_image_rgb(path: Path, where: str) -> np.ndarray:
