@@ -13,6 +13,7 @@ A YAML or JSON mapping:
     train: {steps: 200}
     eval: {n: 64}                 # synthetic test scenes after the train and validation ones
     jobs: 1
+    cluster: {partition: gpu, time_limit: "12:00:00", gpus_per_run: 1}  # --backend slurm
 
 ``common`` goes into both the search and the training config (data, resolution, batch,
 threads); ``search`` and ``train`` are checked by the search and training config builders
@@ -38,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from archtools.errors import ArchtoolsError
 from archtools.search.config import build_search_config, build_train_config, load_config_file
 from archtools.space.selection import gate_name
+from archtools.study.cluster import ClusterSettings
 
 
 class EvalSettings(BaseModel):
@@ -102,6 +104,9 @@ class StudyConfig(BaseModel):
     train: dict[str, Any] = Field(default_factory=dict)
     eval: EvalSettings = Field(default_factory=lambda: EvalSettings.model_validate({}))
     jobs: int = Field(1, ge=1, description="runs at once (overridden by --jobs)")
+    cluster: ClusterSettings | None = Field(
+        None, description="SLURM resources per run (archtools.study.cluster; --backend slurm)"
+    )
 
     @field_validator("gates")
     @classmethod
