@@ -73,15 +73,24 @@ class Hooks:
     Attributes:
         on_batch: ``(step, phase, x) -> x`` applied to each input batch (``phase``:
             ``weights`` or ``arch`` in a search, ``train`` in a training run).
-        after_step: ``(step) -> None`` called after each step.
+        after_step: ``(step) -> None`` called after each step (after its checkpoint).
+        on_phase: ``(phase, step) -> None`` called as a run enters a phase after its last step:
+            ``discretize`` (before the final spec is built) and ``report`` (``final_spec.json``
+            written, ``run.json`` not yet).
     """
 
     on_batch: Callable[[int, str, Tensor], Tensor] | None = None
     after_step: Callable[[int], None] | None = None
+    on_phase: Callable[[str, int], None] | None = None
 
     def batch(self, step: int, phase: str, x: Tensor) -> Tensor:
         """``on_batch`` applied to ``x`` (``x`` itself without one)."""
         return x if self.on_batch is None else self.on_batch(step, phase, x)
+
+    def phase(self, name: str, step: int) -> None:
+        """``on_phase(name, step)``, when there is one."""
+        if self.on_phase is not None:
+            self.on_phase(name, step)
 
 
 def seed_everything(seed: int) -> None:

@@ -14,12 +14,13 @@ candidates whose weight is below ``prune_threshold``; one closed for ``prune_pat
 consecutive steps is pruned for good: its weight is 0 from then on (in the layer's sum, the
 expected-FLOPs term and the trace's ``weight`` column, which SPEC section 8 defines as what the
 layer multiplies the output by; its ``alpha`` is still logged), and the fast layers stop running
-it. The pruner's state is checkpointed. The schedules (eps, lambda, lr, tau) are functions of
-the step; batches come from a stateless seeded order; so a run is reproducible from its seed on
-a CPU and a resumed run continues as if never stopped. Under ``torchrun`` the supernet is
-wrapped in DistributedDataParallel for the weights step, every ``sync_check_every`` steps and
-at every checkpoint the alphas are compared across ranks (a difference stops the run), and
-rank 0 alone writes the run directory.
+it from the next flush of the trace (the pruner works on the device, copying nothing to the host
+within a step). The pruner's state is checkpointed. The schedules (eps, lambda, lr, tau) are
+functions of the step; batches come from a stateless seeded order; so a run is reproducible
+from its seed on a CPU and a resumed run continues as if never stopped. Under ``torchrun`` the
+supernet is wrapped in DistributedDataParallel for the weights step, every ``sync_check_every``
+steps and at every checkpoint the alphas are compared across ranks (a difference stops the
+run), and rank 0 alone writes the run directory.
 
 The trace values of a step stay on the device; every ``log_every`` steps they are copied off
 it at once and written (:mod:`archtools.search.trace`). The spec is not rebuilt every step:
@@ -59,7 +60,7 @@ from archtools.nn.fused.layer import FastMixedLayer
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
-from archtools.search.data import BatchOrder, config_splits, data_summary
+from archtools.search.data import BatchOrder, batch_order, config_splits, data_summary
 from archtools.search.discretize import run_fields, supernet_spec
 from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.memory import plan_for_run, recompute_layers
@@ -160,7 +161,7 @@ class Search(RunLoop):
         cfg, rt = self.cfg, self.rt
         self.train, self.val = config_splits(cfg)
         self.data_report = data_summary(rt, self.train, self.val)
-        self.train_order = BatchOrder(len(self.train), cfg.batch_size, cfg.seed, rt.rank, rt.world)
+        self.train_order = batch_order(self.train, cfg.batch_size, cfg.seed, rt.rank, rt.world)
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
@@ -238,6 +239,7 @@ class Search(RunLoop):
                 {k: v.cpu() if isinstance(v, Tensor) else v for k, v in ck["pruner"].items()}
             )
             self.supernet.set_live(self.pruner.live)  # moved to the supernet's device there
+        self._set_schedule(int(ck["step"]))  # the gates' eps and tau of the step reached
 
     def open_outputs(self, resume: bool) -> None:
         """``config.yaml`` and the trace writer (the trace cut back to the checkpoint)."""
@@ -339,8 +341,8 @@ class Search(RunLoop):
             return
         with torch.no_grad():
             w = self.supernet.candidate_weights()
-        if self.pruner.update(w):
-            self.supernet.set_live(self.pruner.live)
+        self.pruner.update(w)  # on the device, no host copy: the weights see it at once
+        self.supernet.live.copy_(self.pruner.live)  # the fast layers at the next flush
 
     def _active(self) -> Tensor:
         """Candidates the current discretisation keeps (on the device; :mod:`.discretize`)."""
@@ -352,11 +354,18 @@ class Search(RunLoop):
         keep = (w >= self.cfg.threshold) & self._held_dev
         return keep.sum(dim=1).clamp(min=1).sum()
 
+    def _set_schedule(self, s: int) -> dict[str, float]:
+        """Set the gates' eps and tau of step ``s`` (a resumed run's at its checkpoint's step:
+        the final discretisation reads the gate weights under them); the step's schedules."""
+        sched = self.schedules.at(max(s, 1), self.total)
+        if s >= 1:
+            self.supernet.eps, self.supernet.tau = sched["eps"], sched["tau"]
+        return sched
+
     def run_step(self, s: int) -> None:
         """Search step ``s`` (1-based): a weights step and an architecture step, values kept."""
-        sched = self.schedules.at(s, self.total)
+        sched = self._set_schedule(s)
         sn = self.supernet
-        sn.eps, sn.tau = sched["eps"], sched["tau"]
         for group in self.opt_a.param_groups:
             group["lr"] = sched["lr_arch"]
         self.model.train()
@@ -381,6 +390,8 @@ class Search(RunLoop):
 
     def flush(self, upto: int) -> None:
         """Copy the kept values of the steps up to ``upto`` off the device once; write them."""
+        if self.pruner is not None and self.impl.impl == "fused":  # the host copy, here
+            self.supernet.set_live(self.pruner.live.cpu())  # the fast layers skip the pruned
         rows = [r for r in self.pending if r["step"] <= upto]
         self.pending = []
         if not rows:
@@ -523,9 +534,11 @@ class Search(RunLoop):
             spec = load_spec(self.run_dir / FINAL_SPEC_NAME)
             note = f"the run is already complete ({self.step} steps): nothing was changed"
             return SearchResult(self.run_dir, spec, saved, note)
+        self.hooks.phase("discretize", self.step)
         spec = self.spec()
         if self.rt.is_main:
             save_spec(spec, self.run_dir / FINAL_SPEC_NAME)
+        self.hooks.phase("report", self.step)
         summary = self.write_summary("complete")
         self.rt.barrier()
         return SearchResult(self.run_dir, spec, summary)
