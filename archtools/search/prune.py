@@ -7,14 +7,19 @@ A :class:`CandidatePruner` watches the live candidate weights (16 x 19, as
 the weights by, so a pruned candidate costs nothing there either; :meth:`apply` tells the
 network's :class:`~archtools.nn.fused.layer.FastMixedLayer` s which blocks to run. A layer always
 keeps at least one candidate (its largest weight). The state (counters and mask) goes into
-checkpoints through :meth:`state_dict` / :meth:`load_state_dict`.
+checkpoints through :meth:`state_dict` / :meth:`load_state_dict` (on the CPU).
+:meth:`update` runs on the weights' device and copies nothing to the host: the trainer applies
+the new mask to the supernet on the device at once (the weight of a pruned candidate is 0 from
+that step), and tells the fast layers which blocks to skip when the step's values come off the
+device anyway (every ``log_every`` steps: until then they still run a pruned block, at weight
+0, the same function).
 
 Example:
     >>> import torch
     >>> held = torch.ones(16, 19, dtype=torch.bool)
     >>> p = CandidatePruner(held, threshold=0.05, patience=2)
     >>> w = torch.full((16, 19), 0.5); w[:, 0] = 0.01
-    >>> p.update(w), p.update(w), int(p.live.sum())
+    >>> bool(p.update(w)), bool(p.update(w)), int(p.live.sum())
     (False, True, 288)
 """
 
@@ -57,25 +62,31 @@ class CandidatePruner:
         self.threshold = float(threshold)
         self.patience = int(patience)
         self.live = held.detach().clone().bool()
-        self.below = torch.zeros(self.live.shape, dtype=torch.long)
+        self.below = torch.zeros(self.live.shape, dtype=torch.long, device=self.live.device)
 
     @torch.no_grad()
-    def update(self, weights: Tensor) -> bool:
-        """Count closed gates, prune those closed for ``patience`` updates; True if any was."""
-        w = weights.detach().to("cpu", torch.float32)
+    def update(self, weights: Tensor) -> Tensor:
+        """Count closed gates, prune those closed for ``patience`` updates.
+
+        All on the weights' device, with no copy to the host (no device sync): the state
+        moves to that device on the first update, and the answer is a tensor.
+
+        Returns:
+            A 0-dim bool tensor on the device: whether :attr:`live` changed.
+        """
+        w = weights.detach().float()
         if w.shape != self.live.shape:
             raise ArchtoolsError(f"expected weights {tuple(self.live.shape)}, got {tuple(w.shape)}")
+        if self.live.device != w.device:
+            self.live, self.below = self.live.to(w.device), self.below.to(w.device)
         closed = (w < self.threshold) & self.live
         self.below = torch.where(closed, self.below + 1, torch.zeros_like(self.below))
-        prune = self.below >= self.patience
-        if not bool(prune.any()):
-            return False
-        new = self.live & ~prune
-        for i in range(new.shape[0]):  # keep at least one per layer: the largest weight
-            if self.live[i].any() and not new[i].any():
-                j = int(w[i].masked_fill(~self.live[i], float("-inf")).argmax())
-                new[i, j] = True
-        changed = bool((new != self.live).any())
+        new = self.live & ~(self.below >= self.patience)
+        # keep at least one per layer that had one: its largest weight
+        emptied = self.live.any(dim=1) & ~new.any(dim=1)
+        best = w.masked_fill(~self.live, float("-inf")).argmax(dim=1, keepdim=True)
+        new.scatter_(1, best, new.gather(1, best) | emptied.unsqueeze(1))
+        changed = (new != self.live).any()
         self.live = new
         return changed
 
@@ -85,7 +96,7 @@ class CandidatePruner:
 
     def state_dict(self) -> dict[str, Any]:
         """Counters, mask and settings, for a checkpoint."""
-        return {"live": self.live.clone(), "below": self.below.clone(),
+        return {"live": self.live.cpu().clone(), "below": self.below.cpu().clone(),
                 "threshold": self.threshold, "patience": self.patience}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
