@@ -3,26 +3,44 @@
 The thresholded architecture of a search (every gate >= 0.5) is what its weights say, not what
 the budget allows: the expected FLOPs the search drives to the budget weigh each candidate by
 its gate, so candidates just above the threshold cost their full FLOPs once discretised.
-:func:`fit_to_budget` turns it into one that fits, changing as little as the order below says.
+:func:`fit_to_budget` turns it into one that fits, by the rules below.
 
 Exact FLOPs of an architecture (equal to :func:`archtools.flops.arch_cost`'s total, tested):
 ``fixed + F_fusion + sum_l (sum_{j in layer l} F_lj + (n_l - 1) * A_l)``, with ``A_l`` the
 convention's cost of one addition of a layer's outputs (0 under fvcore).
 
-**The order** (``fit: budget``), run only while the architecture exceeds the budget:
+**The rules** (``fit: budget``), run only when the architecture exceeds the budget:
 
-1. *remove*: the selected candidates are visited by increasing gate weight (ties: the dearer
-   first, then lower layer, then lower canonical index); each is removed unless it is the last
-   one of its layer (a layer is never emptied);
+1. *remove*, one candidate at a time while it does not fit: the one whose removal costs the
+   least gate weight per FLOP saved, counting only the FLOPs the budget still needs
+   (``w / min(saved, over)``, ``over`` = FLOPs above the budget; so once one removal would
+   suffice, the lightest such one goes). A removal that saves nothing (a ``skip`` that costs
+   0 FLOPs under fvcore) is never made, and a layer's last candidate is never removed.
+   Ties: the larger saving, then lower layer, then lower canonical index;
 2. *fusion*: if every layer is down to one candidate and it still does not fit, the fusion
    becomes the most probable held fusion that makes it fit, else the cheapest held one;
 3. *swap*: layers by increasing weight of their remaining candidate get that candidate
-   replaced by the layer's cheapest held candidate, until it fits.
+   replaced by the layer's cheapest held candidate, until it fits;
+4. *add back*, once it fits: a fusion changed in step 2 becomes the most probable held one
+   that still fits (if more probable); then candidates are added while they fit, in one pass,
+   **highest weight per FLOP first** (the same measure as step 1; ties: higher weight, lower
+   layer, lower index): first those steps 1 and 3 took out, then the unselected held candidates
+   of positive weight and positive cost. The pass leaves no candidate of that pool that would
+   still fit, so the fitted architecture ends within the cost of the cheapest left-out
+   candidate under the budget: within 5 % whenever the space holds one costing at most 5 % of
+   the budget (a property test checks both on random weights and budgets, over the full space
+   and restricted ones).
 
 Any budget >= :func:`min_flops` (each layer's cheapest held candidate, the cheapest held
-fusion) is met after step 3. ``fit: fill`` then also *adds back*, while the budget allows,
-the unselected held candidates of positive weight by decreasing weight (each one that would
-not fit is skipped). ``fit: none`` keeps the thresholded architecture as it is.
+fusion) is met after step 3. ``fit: fill`` runs step 4 whether or not the architecture had to
+shrink, and its pool also takes the free (zero-cost) candidates of positive weight.
+``fit: none`` keeps the thresholded architecture as it is; so does ``fit: budget`` when it
+already fits.
+
+The table is read only through ``candidate_flops``, ``fusion_flops``, ``stem_flops``,
+``head_flops`` (and ``add_flops``, when the table has one, for the cost of one more output
+addition per layer; else the convention's addition FLOPs), so a table of the same shape in
+other units (a latency table, say) is fitted by the same rules.
 
 Example:
     >>> import numpy as np
@@ -42,6 +60,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Literal, get_args
@@ -60,6 +79,8 @@ from archtools.spec import ArchSpec
 FitMode = Literal["none", "budget", "fill"]
 FIT_MODES: tuple[str, ...] = get_args(FitMode)
 MoveKind = Literal["remove", "fusion", "swap", "add"]
+Cost = int | float
+"""A cost from the table: a Python int for integer tables (FLOPs), else a float."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +98,7 @@ class FitMove:
     kind: MoveKind
     layer: int | None
     candidate: str
-    flops: int
+    flops: Cost
 
 
 @dataclass(frozen=True)
@@ -96,13 +117,13 @@ class BudgetFit:
     """
 
     mode: str
-    budget_flops: int
+    budget_flops: Cost
     thresholded: Arch
-    thresholded_flops: int
+    thresholded_flops: Cost
     arch: Arch
-    flops: int
+    flops: Cost
     moves: tuple[FitMove, ...]
-    min_flops: int
+    min_flops: Cost
 
     @property
     def fits(self) -> bool:
@@ -117,7 +138,7 @@ class BudgetFit:
         """Plain-JSON summary: FLOPs (GFLOPs) side by side, gaps to the budget, the moves."""
         b = self.budget_flops
 
-        def gap(f: int) -> float:
+        def gap(f: Cost) -> float:
             return round((f - b) / b, 6)
 
         return {
@@ -140,8 +161,21 @@ class BudgetFit:
         }
 
 
-def _add_costs(costs: SpaceCosts) -> tuple[int, ...]:
-    """Per layer, the FLOPs of one addition of two candidates' outputs."""
+def _num(x: Any) -> Cost:
+    """A table entry as a Python number: exact ``int`` for integer tables, ``float`` otherwise."""
+    v = np.asarray(x)
+    return int(v) if np.issubdtype(v.dtype, np.integer) else float(v)
+
+
+def _add_costs(costs: SpaceCosts) -> tuple[Cost, ...]:
+    """Per layer, the cost of one more candidate's output addition.
+
+    A table's own ``add_flops`` (16 entries) when it has one (a latency table, say), else the
+    FLOPs of the addition under ``costs.convention``.
+    """
+    own = getattr(costs, "add_flops", None)
+    if own is not None:
+        return tuple(_num(a) for a in np.asarray(own).reshape(NUM_LAYERS))
     return _adds(costs.height, costs.width, costs.convention)
 
 
@@ -158,13 +192,18 @@ def _bits(mask: int) -> list[int]:
     return [j for j in range(NUM_CANDIDATES) if mask >> j & 1]
 
 
-def exact_flops(costs: SpaceCosts, arch: Arch) -> int:
-    """Exact FLOPs of an architecture from the tables (equal to ``arch_cost(...).total_flops``)."""
+def exact_flops(costs: SpaceCosts, arch: Arch) -> Cost:
+    """Exact FLOPs of an architecture from the tables (equal to ``arch_cost(...).total_flops``).
+
+    Only ``candidate_flops``, ``fusion_flops``, ``stem_flops``, ``head_flops`` and the addition
+    cost (:func:`_add_costs`) are read, so any table of that shape works (an ``int`` for
+    integer tables).
+    """
     add = _add_costs(costs)
-    total = costs.fixed_flops + int(costs.fusion_flops[arch.fusion])
+    total = _num(costs.stem_flops) + _num(costs.head_flops) + _num(costs.fusion_flops[arch.fusion])
     for i, m in enumerate(arch.masks):
         js = _bits(m)
-        total += int(costs.candidate_flops[i, js].sum()) + (len(js) - 1) * add[i]
+        total += _num(costs.candidate_flops[i, js].sum()) + (len(js) - 1) * add[i]
     return total
 
 
@@ -184,7 +223,7 @@ def _cheapest(row: np.ndarray, held_row: np.ndarray) -> int:
 
 def min_flops(
     costs: SpaceCosts, held: np.ndarray | None = None, fusion_held: np.ndarray | None = None
-) -> int:
+) -> Cost:
     """FLOPs of the cheapest architecture of the (restricted) space: the least any fit reaches."""
     h, fh = _held(held, fusion_held)
     masks = tuple(1 << _cheapest(costs.candidate_flops[i], h[i]) for i in range(NUM_LAYERS))
@@ -195,14 +234,14 @@ def fit_to_budget(
     arch: Arch,
     weights: np.ndarray,
     fusion_probs: np.ndarray,
-    budget_flops: int,
+    budget_flops: Cost,
     costs: SpaceCosts,
     *,
     held: np.ndarray | None = None,
     fusion_held: np.ndarray | None = None,
     mode: str = "budget",
 ) -> BudgetFit:
-    """Fit ``arch`` to ``budget_flops`` in the order of the module docstring.
+    """Fit ``arch`` to ``budget_flops`` by the rules of the module docstring.
 
     Args:
         arch: the thresholded architecture.
@@ -224,14 +263,15 @@ def fit_to_budget(
     if w.shape != (NUM_LAYERS, NUM_CANDIDATES) or p.shape != (NUM_FUSIONS,):
         raise ArchtoolsError(f"fit: expected (16, 19) weights and (4,) fusion, got {w.shape}")
     h, fh = _held(held, fusion_held)
-    cf, add = costs.candidate_flops, _add_costs(costs)
+    cf, add, ff = costs.candidate_flops, _add_costs(costs), costs.fusion_flops
     masks, fusion = list(arch.masks), arch.fusion
     flops = start = exact_flops(costs, arch)
     moves: list[FitMove] = []
+    taken: set[tuple[int, int]] = set()  # candidates the fit removed or swapped out
 
-    def layer_cost(i: int, m: int) -> int:
+    def layer_cost(i: int, m: int) -> Cost:
         js = _bits(m)
-        return int(cf[i, js].sum()) + (len(js) - 1) * add[i]
+        return _num(cf[i, js].sum()) + (len(js) - 1) * add[i]
 
     def move(kind: MoveKind, layer: int | None, what: str, new_mask: int | None = None) -> None:
         nonlocal flops
@@ -240,29 +280,39 @@ def fit_to_budget(
             masks[layer] = new_mask
         moves.append(FitMove(kind, layer, what, flops))
 
-    if mode != "none":
-        order = sorted(
-            ((i, j) for i in range(NUM_LAYERS) for j in _bits(masks[i])),
-            key=lambda ij: (w[ij], -int(cf[ij]), ij[0], ij[1]),
-        )
-        for i, j in order:  # 1. remove, lowest weight first
-            if flops <= budget_flops:
+    def set_fusion(k: int) -> None:
+        nonlocal fusion, flops
+        flops += _num(ff[k]) - _num(ff[fusion])
+        fusion = k
+        move("fusion", None, FUSION_NAMES[k])
+
+    held_f = [int(k) for k in np.flatnonzero(fh)]
+    if mode != "none" and flops > budget_flops:
+        saved = np.asarray(cf, np.float64) + np.asarray(add, np.float64)[:, None]
+        sel = np.array([[m >> j & 1 for j in range(NUM_CANDIDATES)] for m in masks], bool)
+        while flops > budget_flops:  # 1. remove: least weight per FLOP it saves (that is needed)
+            # a layer's last candidate stays; a removal that saves nothing is never made
+            ok = sel & (sel.sum(axis=1, keepdims=True) > 1) & (saved > 0)
+            if not ok.any():
                 break
-            if masks[i] & ~(1 << j):
-                move("remove", i, CANDIDATE_NAMES[j], masks[i] & ~(1 << j))
+            need = np.minimum(saved, float(flops - budget_flops))
+            ratio = np.divide(w, need, out=np.full_like(w, np.inf), where=ok)
+            tied = ok & (ratio == ratio.min())
+            i, j = np.argwhere(tied & (saved == saved[tied].max()))[0]  # row-major: lowest i, j
+            i, j = int(i), int(j)
+            sel[i, j] = False
+            taken.add((i, j))
+            move("remove", i, CANDIDATE_NAMES[j], masks[i] & ~(1 << j))
         if flops > budget_flops:  # 2. the fusion
-            held_f = [int(k) for k in np.flatnonzero(fh)]
-            ff = costs.fusion_flops
-            base = flops - int(ff[fusion])
-            fitting = [k for k in held_f if base + int(ff[k]) <= budget_flops]
-            best = (
+            base = flops - _num(ff[fusion])
+            fitting = [k for k in held_f if base + _num(ff[k]) <= budget_flops]
+            f_best = (
                 max(fitting, key=lambda k: (p[k], -k))
                 if fitting
-                else min(held_f, key=lambda k: (int(ff[k]), k))
+                else min(held_f, key=lambda k: (_num(ff[k]), k))
             )
-            if int(ff[best]) < int(ff[fusion]):
-                fusion, flops = best, base + int(ff[best])
-                move("fusion", None, FUSION_NAMES[best])
+            if _num(ff[f_best]) < _num(ff[fusion]):
+                set_fusion(f_best)
         if flops > budget_flops:  # 3. swap sole candidates for the layer's cheapest
             sole = sorted(range(NUM_LAYERS), key=lambda i: (float(w[i, _bits(masks[i])].max()), i))
             for i in sole:
@@ -270,31 +320,72 @@ def fit_to_budget(
                     break
                 c = _cheapest(cf[i], h[i])
                 if layer_cost(i, 1 << c) < layer_cost(i, masks[i]):
-                    old = "+".join(CANDIDATE_NAMES[j] for j in _bits(masks[i]))
-                    move("swap", i, f"{old}->{CANDIDATE_NAMES[c]}", 1 << c)
-        if mode == "fill":  # 4. add back, highest weight first, while it fits
-            spare = [
-                (i, j)
-                for i in range(NUM_LAYERS)
-                for j in range(NUM_CANDIDATES)
-                if h[i, j] and w[i, j] > 0 and not masks[i] >> j & 1
-            ]
-            for i, j in sorted(spare, key=lambda ij: (-w[ij], int(cf[ij]), ij[0], ij[1])):
-                new = masks[i] | 1 << j
-                if flops + layer_cost(i, new) - layer_cost(i, masks[i]) <= budget_flops:
-                    move("add", i, CANDIDATE_NAMES[j], new)
+                    old = _bits(masks[i])
+                    taken.update((i, j) for j in old if j != c)
+                    names = "+".join(CANDIDATE_NAMES[j] for j in old)
+                    move("swap", i, f"{names}->{CANDIDATE_NAMES[c]}", 1 << c)
+        if flops <= budget_flops and fusion != arch.fusion:  # 4a. a more probable fusion back
+            base = flops - _num(ff[fusion])
+            up = [k for k in held_f if p[k] > p[fusion] and base + _num(ff[k]) <= budget_flops]
+            if up:
+                set_fusion(max(up, key=lambda k: (p[k], -k)))
+    refill = mode == "fill" or (mode == "budget" and bool(moves))
+    if refill and flops <= budget_flops:  # 4b. add back while it fits
+        _add_back(w, h, cf, add, masks, taken, mode, budget_flops - flops, move)
     fitted = Arch(tuple(masks), fusion)
-    assert flops == exact_flops(costs, fitted), "incremental FLOPs drifted from the tables"
+    exact = exact_flops(costs, fitted)
+    assert flops == exact or math.isclose(flops, exact), "incremental cost drifted from the tables"
     return BudgetFit(
         mode,
-        int(budget_flops),
+        budget_flops,
         arch,
         start,
         fitted,
-        flops,
+        exact,
         tuple(moves),
         min_flops(costs, h, fh),
     )
+
+
+def _add_back(
+    w: np.ndarray,
+    h: np.ndarray,
+    cf: np.ndarray,
+    add: tuple[Cost, ...],
+    masks: list[int],
+    taken: set[tuple[int, int]],
+    mode: str,
+    spare: Cost,
+    move: Any,
+) -> None:
+    """Step 4b: add candidates while they fit, the fit's own removals first (module docstring).
+
+    One pass suffices: adding a candidate to a layer costs its FLOPs plus one addition whatever
+    else the layer holds, and the spare budget only shrinks, so a candidate that did not fit
+    when visited never fits later (the result is maximal over the pool).
+    """
+
+    def cost(ij: tuple[int, int]) -> Cost:
+        return _num(cf[ij]) + add[ij[0]]
+
+    def rank(ij: tuple[int, int]) -> tuple[int, float, float, int, int]:
+        c = cost(ij)
+        ratio = float(w[ij]) / float(c) if c > 0 else math.inf
+        return (ij not in taken, -ratio, -float(w[ij]), ij[0], ij[1])
+
+    pool = [
+        (i, j)
+        for i in range(NUM_LAYERS)
+        for j in range(NUM_CANDIDATES)
+        if h[i, j]
+        and not masks[i] >> j & 1
+        and ((i, j) in taken or (w[i, j] > 0 and (mode == "fill" or cost((i, j)) > 0)))
+    ]
+    for i, j in sorted(pool, key=rank):
+        c = cost((i, j))
+        if c <= spare:
+            spare -= c
+            move("add", i, CANDIDATE_NAMES[j], masks[i] | 1 << j)
 
 
 def fit_spec(
