@@ -186,4 +186,4 @@ class ClusterSettings(BaseModel):
             err = exc.errors()[0]
             loc = ".".join(str(x) for x in err["loc"])
             msg = str(err["msg"]).removeprefix("Value error, ")
-            raise ArchtoolsError(f"cluster key {loc!r}: {msg}", where="flags") from None
+            raise ArchtoolsError(f"study key 'cluster.{loc}': {msg}", where="flags") from None
