@@ -36,6 +36,8 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -154,6 +156,44 @@ def _compiler() -> str:
     return cc
 
 
+@contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive lock on ``path`` (``flock``; where there is none, no lock: the build's
+    ``os.replace`` still leaves one complete file)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _compile(cc: str, flags: list[str], sources: list[Path], out: Path, log: Path) -> list[str]:
+    """Compile ``sources`` into ``out`` (its command and warnings into ``log``); the flags used."""
+    c_files = [str(p) for p in sources if p.suffix == ".c"]
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        lib = Path(tmp) / "k.so"
+        proc = None
+        for extra in (PREFERRED, []):  # a compiler without the preference: plain flags
+            cmd = [cc, *flags, *extra, f"-I{source_dir()}", *c_files, "-o", str(lib)]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode == 0:
+                flags = [*flags, *extra]
+                break
+        assert proc is not None
+        if proc.returncode != 0:
+            raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:2000]}")
+        Path(tmp, "k.log").write_text(" ".join([cc, *flags]) + "\n" + proc.stderr)
+        os.replace(Path(tmp, "k.log"), log)
+        os.replace(lib, out)  # atomic: a reader never sees a half-written library
+    return flags
+
+
 def compile_library(isa: str | None = None) -> Build:
     """Compile (or find in the cache) the library for ``isa`` (default :func:`isa_setting`).
 
@@ -179,22 +219,9 @@ def compile_library(isa: str | None = None) -> Build:
     log = out.with_suffix(".log")
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
-        c_files = [str(p) for p in sources if p.suffix == ".c"]
-        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-            lib = Path(tmp) / "k.so"
-            proc = None
-            for extra in (PREFERRED, []):  # a compiler without the preference: plain flags
-                cmd = [cc, *flags, *extra, f"-I{source_dir()}", *c_files, "-o", str(lib)]
-                proc = subprocess.run(cmd, capture_output=True, text=True)
-                if proc.returncode == 0:
-                    flags = [*flags, *extra]
-                    break
-            assert proc is not None
-            if proc.returncode != 0:
-                raise RuntimeError(f"{cc} failed: {proc.stderr.strip()[:2000]}")
-            Path(tmp, "k.log").write_text(" ".join([cc, *flags]) + "\n" + proc.stderr)
-            os.replace(Path(tmp, "k.log"), log)
-            os.replace(lib, out)  # atomic: a concurrent build leaves one complete file
+        with _locked(out.with_suffix(".lock")):  # concurrent processes compile it once
+            if not out.exists():
+                flags = _compile(cc, flags, sources, out, log)
     text = log.read_text() if log.exists() else ""
     first, _, warnings = text.partition("\n")
     command = tuple(first.split()) if first else (cc, *flags)
