@@ -108,7 +108,7 @@ def test_bench_budget_writes_report(tmp_path: Path) -> None:
 def test_sample_under_budget_counts_in_the_named_convention() -> None:
     """``--convention torch``: the budget holds in FlopCounterMode's count (2 per multiply-add)."""
     budget = 2 * BUDGET_G  # the torch dialect counts about twice fvcore's figure
-    args = ["sample", "-n", "2", "--budget-gflops", str(budget), "-r", RES, "-c", "torch"]
+    args = ["sample", "-n", "2", "--budget-gflops", str(budget), "-r", RES, "--convention", "torch"]
     for line in _run(*args).strip().splitlines():
         spec = parse_spec(json.loads(line))
         torch_flops = arch_cost(spec.to_arch(), 64, 64, spec.keypoints, "torch").total_flops

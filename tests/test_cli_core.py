@@ -72,7 +72,8 @@ def test_flops_json_fields(spec_file: Path) -> None:
 
 
 def test_flops_resolution_and_fma2(spec_file: Path) -> None:
-    res = runner.invoke(app, ["flops", str(spec_file), "-r", "200x328", "-c", "fma2", "-f", "json"])
+    args = ["flops", str(spec_file), "-r", "200x328", "--convention", "fma2", "-f", "json"]
+    res = runner.invoke(app, args)
     data = json.loads(res.output)
     arch = SearchSpace.full().sample(1, rng=4)[0]
     assert data["convention"] == "fma2"

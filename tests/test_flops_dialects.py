@@ -130,7 +130,7 @@ def test_cli_compare_json_and_md(spec_file: Path) -> None:
 def test_cli_convention_option_and_conventions(spec_file: Path) -> None:
     arch = load_spec(spec_file).to_arch()
     for name in ("deepspeed", "fma2"):
-        res = runner.invoke(app, ["flops", str(spec_file), "-c", name, "-f", "json"])
+        res = runner.invoke(app, ["flops", str(spec_file), "--convention", name, "-f", "json"])
         assert res.exit_code == 0, res.output
         assert (
             json.loads(res.output)["total_flops"]
@@ -142,12 +142,12 @@ def test_cli_convention_option_and_conventions(spec_file: Path) -> None:
     assert names == convention_names()
     cols, rows, _ = conventions_table()
     assert len(rows) == len(names) and "known bugs" in cols
-    bad = runner.invoke(app, ["flops", str(spec_file), "-c", "nope"])
+    bad = runner.invoke(app, ["flops", str(spec_file), "--convention", "nope"])
     assert isinstance(bad.exception, ArchtoolsError) and "unknown convention" in str(bad.exception)
 
 
 def test_space_and_count_take_a_convention() -> None:
-    res = runner.invoke(app, ["space", "-r", "64x64", "-c", "thop", "-f", "json"])
+    res = runner.invoke(app, ["space", "-r", "64x64", "--convention", "thop", "-f", "json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output)["convention"] == "thop"
 

@@ -28,6 +28,7 @@ from typing import Any, Final
 import numpy as np
 
 from archtools.analysis.costs import GFLOP, discrete_flops, expected_gflops
+from archtools.analysis.final import FINAL_SELECTION_NAME, SelectionInputs, decide, fit_summary
 from archtools.analysis.trace import Trace
 from archtools.errors import ArchtoolsError, unknown_name
 from archtools.space.arch import Arch
@@ -47,6 +48,7 @@ __all__ = [
     "MODES",
     "check_threshold",
     "discretize",
+    "discretize_final",
     "fusion_choice",
     "resolve_mode",
     "select",
@@ -156,6 +158,55 @@ def discretize(
     return ArchSpec.from_arch(
         arch,
         name=name or f"{trace.name}-step{int(trace.steps[i])}",
+        height=info.height,
+        width=info.width,
+        keypoints=info.keypoints,
+        meta=meta,
+    )
+
+
+def discretize_final(
+    trace: Trace, inputs: SelectionInputs, *, name: str | None = None
+) -> ArchSpec:
+    """The run's final architecture, decided again from its recorded inputs (the trainer's
+    ``final_selection.json``, :mod:`archtools.analysis.final`): ``final_spec.json``'s.
+
+    Args:
+        trace: the run's trace (its resolution, K and provenance).
+        inputs: the final selection's inputs.
+        name: the spec's name (default: ``<run>-final``).
+
+    Returns:
+        The fitted spec; ``meta`` as :func:`discretize`'s, with ``fit`` beside it.
+    """
+    info = trace.info
+    made = decide(inputs, info.height, info.width, info.keypoints)
+    costs = trace.costs()
+    sel = np.array([[bool(m >> c & 1) for c in range(trace.held.shape[1])]
+                    for m in made.arch.masks])  # fmt: skip
+    meta: dict[str, Any] = {
+        "generator": "archtools.analysis.discrete.discretize_final",
+        "archtools_version": _version(),
+        "run": str(info.run_dir) if info.run_dir else None,
+        "step": inputs.step,
+        "threshold": inputs.threshold if inputs.selection == "threshold" else None,
+        "mode": inputs.selection,
+        "mode_reason": f"the run's final selection ({FINAL_SELECTION_NAME}: the weights after "
+        f"step {inputs.step}'s architecture update, the trainer's rule)",
+        "gate": trace.gate,
+        "fusion_probabilities": [round(float(p), 6) for p in inputs.fusion_probs],
+        "budget_gflops": inputs.budget_gflops,
+        "budget_source": FINAL_SELECTION_NAME,
+        "convention": costs.convention,
+        "gflops": float(discrete_flops(costs, sel[None], np.array([made.arch.fusion]))[0]) / GFLOP,
+        "expected_gflops": made.expected_gflops,
+        "resolution_source": info.resolution_source,
+    }
+    if made.fit is not None:
+        meta["fit"] = fit_summary(made.expected_gflops, made.fit)
+    return ArchSpec.from_arch(
+        made.arch,
+        name=name or f"{trace.name}-final",
         height=info.height,
         width=info.width,
         keypoints=info.keypoints,

@@ -118,8 +118,15 @@ def build_report(
             [
                 ("generated", datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")),
                 ("command", command or "archtools.analysis.report.write_report"),
-                *[(f"input {k}", f"{s.path} ({s.kind})") for k, s in enumerate(sources, 1)],
-                *([("compare", f"{compare.path} ({compare.kind})")] if compare else []),
+                *[
+                    (f"input {k}", s.description or f"{s.path} ({s.kind})")
+                    for k, s in enumerate(sources, 1)
+                ],
+                *(
+                    [("compare", compare.description or f"{compare.path} ({compare.kind})")]
+                    if compare
+                    else []
+                ),
                 *([("eval", str(eval_path))] if eval_path else []),
                 *[(f"version {n}", v) for n, v in versions().items()],
             ]
@@ -161,9 +168,10 @@ def write_report(
     resolution: tuple[int, int] | None = None,
     compare: str | os.PathLike[str] | None = None,
     eval_path: str | os.PathLike[str] | None = None,
-    threshold: float = DEFAULT_THRESHOLD,
+    threshold: float | None = None,
     title: str | None = None,
     command: str | None = None,
+    step: int | None = None,
 ) -> ReportFiles:
     """Write ``report.html`` (self-contained) and ``report.md`` (+ ``img/``) into ``out_dir``.
 
@@ -173,20 +181,25 @@ def write_report(
         resolution: (height, width) for runs that do not say their own.
         compare: a spec or run to diff the first input against.
         eval_path: a JSON object of pose results (``archtools eval --format json``).
-        threshold: the discretisation threshold.
+        threshold: the discretisation threshold (given: a run's architecture is its trace's
+            step, unfitted, instead of its ``final_spec.json``; :func:`.sources.run_architecture`).
         title: the report's title.
         command: the command line, for the provenance.
+        step: a trace step as a run's architecture instead of its ``final_spec.json``.
 
     Returns:
         The paths written.
     """
-    sources = [load_source(p, resolution=resolution, threshold=threshold) for p in inputs]
-    cmp = load_source(compare, resolution=resolution, threshold=threshold) if compare else None
+    def load(p: str | os.PathLike[str]) -> Source:
+        return load_source(p, resolution=resolution, threshold=threshold, step=step)
+
+    sources = [load(p) for p in inputs]
+    cmp = load(compare) if compare else None
     doc = build_report(
         sources,
         compare=cmp,
         eval_path=Path(eval_path) if eval_path else None,
-        threshold=threshold,
+        threshold=DEFAULT_THRESHOLD if threshold is None else threshold,
         title=title,
         command=command,
     )

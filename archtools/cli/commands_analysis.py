@@ -21,7 +21,7 @@ from typing import Any
 
 import typer
 
-from archtools.cli.common import FORMAT_OPTION
+from archtools.cli.common import FORMAT_OPTION, architecture
 from archtools.cli.output import Format, Output, Table, emit, say
 from archtools.errors import ArchtoolsError
 from archtools.space.macro import parse_resolution
@@ -86,8 +86,19 @@ def trace_summary(
 @app.command("discretize")
 def discretize_cmd(
     run: Path = typer.Argument(..., help=RUN_HELP, show_default=False),
-    threshold: float = typer.Option(0.5, "--threshold", "-t", help=THRESHOLD_HELP),
-    step: int | None = typer.Option(None, "--step", "-s", help="Logged step (default: the last)."),
+    threshold: float | None = typer.Option(
+        None,
+        "--threshold",
+        "-t",
+        help="Keep candidates whose weight is >= this, at a trace step (default 0.5).",
+    ),
+    step: int | None = typer.Option(
+        None,
+        "--step",
+        "-s",
+        help="Logged step of the trace (default: the run's final selection, which gives its "
+        "final_spec.json; else the last step).",
+    ),
     mode: str = typer.Option(
         "auto", "--mode", help="auto (argmax for softmax/DARTS gates), threshold or argmax."
     ),
@@ -99,30 +110,49 @@ def discretize_cmd(
         None, "--output", "-o", help="Write the spec here (atomically)."
     ),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RES_HELP),
-    fit: str = typer.Option(
-        "budget",
+    fit: str | None = typer.Option(
+        None,
         "--fit",
         help="Fit to the run's budget (archtools.budget.fit): budget "
-        "(remove lowest-weight candidates until it fits), fill (then add back), or none.",
+        "(remove lowest-weight candidates until it fits), fill (then add back), or none "
+        "(default: the run's final selection's, else budget).",
     ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
-    """Discretise a run at a step into a spec (weight >= threshold; empty layer keeps its largest),
-    fitted to the run's budget; expected, thresholded and fitted GFLOPs shown side by side.
+    """Discretise a run into a spec (weight >= threshold; empty layer keeps its largest), fitted
+    to the run's budget; expected, thresholded and fitted GFLOPs shown side by side.
 
-    With --format json the spec itself is printed (pipe it to a file, or use -o).
+    Without --step, --threshold, --mode or --gate, a search's final selection
+    (final_selection.json: the weights after its last architecture update) is decided again:
+    the result is its final_spec.json. With them, a step of the trace (whose weights are those
+    the step's architecture update started from). With --format json the spec itself is
+    printed (pipe it to a file, or use -o).
     """
-    from archtools.analysis.discrete import discretize
+    import dataclasses
+
+    from archtools.analysis.discrete import discretize, discretize_final
+    from archtools.analysis.final import FINAL_SELECTION_NAME, read_selection
     from archtools.analysis.report_tables import spec_layer_table
     from archtools.budget.fit import fit_spec
     from archtools.spec import save_spec, spec_to_dict
 
     t = _trace(run, resolution)
-    spec = discretize(t, threshold, step, mode=mode, gate=gate, name=name)
-    budget, i = spec.meta["budget_gflops"], t.step_index(step)
-    if budget is not None:
-        held = {"held": t.held, "fusion_held": t.fusion_held, "mode": fit}
-        spec, _ = fit_spec(spec, t.weights[i], t.fusion[i], budget, t.costs(), **held)
+    asked = step is not None or threshold is not None or mode != "auto" or gate is not None
+    final = None if asked else read_selection(run)
+    if final is not None:
+        if fit is not None:
+            final = dataclasses.replace(final, fit=fit)
+        spec = discretize_final(t, final, name=name)
+        budget, fit = final.budget_gflops, final.fit or "budget"
+        source = f"{FINAL_SELECTION_NAME} (the trainer's final selection, after step {final.step})"
+    else:
+        spec = discretize(t, 0.5 if threshold is None else threshold, step, mode=mode, gate=gate,
+                          name=name)  # fmt: skip
+        budget, i, fit = spec.meta["budget_gflops"], t.step_index(step), fit or "budget"
+        source = f"trace step {spec.meta['step']} (the weights before its architecture update)"
+        if budget is not None:
+            held = {"held": t.held, "fusion_held": t.fusion_held, "mode": fit}
+            spec, _ = fit_spec(spec, t.weights[i], t.fusion[i], budget, t.costs(), **held)
     if output is not None:
         save_spec(spec, output)
         if str(output) == "-":  # stdout holds the spec alone, for a pipe
@@ -130,6 +160,7 @@ def discretize_cmd(
     meta = spec.meta
     summary = [
         ("name", spec.name),
+        ("source", source),
         ("compact id", spec.compact_id()),
         ("step", str(meta["step"])),
         ("mode", f"{meta['mode']} ({meta['mode_reason']})"),
@@ -164,6 +195,20 @@ OUT_OPT = typer.Option(..., "--output", "-o", help=OUT_FILE_HELP, show_default=F
 RUN_ARG = typer.Argument(..., help=RUN_HELP, show_default=False)
 RES_OPT = typer.Option(None, "--resolution", "-r", help=RES_HELP)
 THR_OPT = typer.Option(0.5, "--threshold", "-t", help=THRESHOLD_HELP)
+ARCH_HELP = (
+    "Spec file, or a run directory: its final_spec.json (fitted to the budget); "
+    "--step/--threshold: a step of its trace, thresholded, not fitted."
+)
+ARCH_STEP_OPT = typer.Option(
+    None, "--step", "-s", help="A run's trace at this logged step instead of its final_spec.json."
+)
+ARCH_THR_OPT = typer.Option(
+    None,
+    "--threshold",
+    "-t",
+    help="A run's trace step (the last, or --step) with this keep threshold instead of its "
+    "final_spec.json (default 0.5 with --step).",
+)
 
 
 @plot_app.command("gates")
@@ -238,35 +283,33 @@ def plot_sensitivity_cmd(
 
 @plot_app.command("arch")
 def plot_arch_cmd(
-    spec: Path = typer.Argument(
-        ...,
-        help="Spec file (or a run directory, discretised at its last step).",
-        show_default=False,
-    ),
+    spec: Path = typer.Argument(..., help=ARCH_HELP, show_default=False),
     output: Path = OUT_OPT,
     resolution: str | None = RES_OPT,
+    step: int | None = ARCH_STEP_OPT,
+    threshold: float | None = ARCH_THR_OPT,
 ) -> None:
     """Draw an architecture like the paper's figure 3: stacked blocks per layer, FLOPs, fusion."""
     from archtools.analysis.archplot import plot_arch
-    from archtools.analysis.sources import load_source
 
-    _save(plot_arch(load_source(spec, resolution=_res(resolution)).spec), output)
+    _save(plot_arch(architecture(spec, step, threshold, _res(resolution))), output)
 
 
 @app.command("graph")
 def graph_cmd(
-    spec: Path = typer.Argument(..., help="Spec file (or a run directory).", show_default=False),
+    spec: Path = typer.Argument(..., help=ARCH_HELP, show_default=False),
     output: Path = typer.Option(
         ..., "--output", "-o", help="Graph file: .graphml or .json (node-link).", show_default=False
     ),
     resolution: str | None = RES_OPT,
+    step: int | None = ARCH_STEP_OPT,
+    threshold: float | None = ARCH_THR_OPT,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Export an architecture as a networkx graph (stem, blocks, layer sums, fusion taps, head)."""
     from archtools.analysis.graph import arch_graph, write_graph
-    from archtools.analysis.sources import load_source
 
-    g = arch_graph(load_source(spec, resolution=_res(resolution)).spec)
+    g = arch_graph(architecture(spec, step, threshold, _res(resolution)))
     write_graph(g, output)
     data = {
         "output": str(output),
@@ -293,7 +336,8 @@ def _consensus_output(c: dict[str, Any]) -> Output:
 def diff_cmd(
     specs: list[Path] = typer.Argument(
         ...,
-        help="Two specs (or run directories): A B; any number with --consensus.",
+        help="Two specs or run directories (each its final_spec.json; --step/--threshold: "
+        "a trace step, unfitted): A B; any number with --consensus.",
         show_default=False,
     ),
     consensus_flag: bool = typer.Option(
@@ -301,7 +345,8 @@ def diff_cmd(
         "--consensus",
         help="Selection frequency per candidate and the majority architecture of all the specs.",
     ),
-    threshold: float = THR_OPT,
+    threshold: float | None = ARCH_THR_OPT,
+    step: int | None = ARCH_STEP_OPT,
     resolution: str | None = RES_OPT,
     output: Path | None = typer.Option(
         None, "--output", "-o", help="With --consensus: write the majority spec here."
@@ -310,13 +355,12 @@ def diff_cmd(
 ) -> None:
     """Compare two architectures per layer: added, removed, kept, Jaccard, FLOPs/params deltas."""
     from archtools.analysis.diff import consensus, diff_specs
-    from archtools.analysis.sources import load_source
 
     if not consensus_flag and len(specs) != 2:
         raise ArchtoolsError(
             f"diff takes exactly two specs (A B), got {len(specs)}; use --consensus for more"
         )
-    loaded = [load_source(p, resolution=_res(resolution), threshold=threshold).spec for p in specs]
+    loaded = [architecture(p, step, threshold, _res(resolution)) for p in specs]
     if consensus_flag:
         c = consensus(loaded)
         if output is not None:
@@ -331,7 +375,10 @@ def diff_cmd(
 @app.command("report")
 def report_cmd(
     inputs: list[Path] = typer.Argument(
-        ..., help="Run directories and/or spec files.", show_default=False
+        ...,
+        help="Run directories (each its final_spec.json; --step/--threshold: a trace step, "
+        "unfitted) and/or spec files.",
+        show_default=False,
     ),
     output: Path = typer.Option(
         ..., "--output", "-o", help="Directory for report.html and report.md.", show_default=False
@@ -343,7 +390,8 @@ def report_cmd(
     eval_file: Path | None = typer.Option(
         None, "--eval", help="Pose results (JSON object, e.g. archtools eval --format json)."
     ),
-    threshold: float = THR_OPT,
+    threshold: float | None = ARCH_THR_OPT,
+    step: int | None = ARCH_STEP_OPT,
     title: str | None = typer.Option(None, "--title", help="Report title."),
 ) -> None:
     """Write a self-contained HTML report and its Markdown twin of runs and specs."""
@@ -353,7 +401,8 @@ def report_cmd(
         "--resolution": resolution,
         "--compare": compare,
         "--eval": eval_file,
-        "--threshold": threshold if threshold != 0.5 else None,
+        "--threshold": threshold,
+        "--step": step,
         "--title": title,
     }
     cmd = " ".join(
@@ -374,6 +423,7 @@ def report_cmd(
         threshold=threshold,
         title=title,
         command=cmd,
+        step=step,
     )
     typer.echo(f"wrote {files.html} and {files.markdown} ({len(files.images)} images)")
 

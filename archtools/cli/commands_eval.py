@@ -14,7 +14,7 @@ from typing import Any
 
 import typer
 
-from archtools.cli.common import FORMAT_OPTION
+from archtools.cli.common import ARCH_STEP_OPTION, FORMAT_OPTION, architecture
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError, unknown_name
 
@@ -61,7 +61,11 @@ app = typer.Typer()
 
 @app.command("eval")
 def eval_cmd(
-    spec: Path = typer.Argument(..., help="The network's spec file.", show_default=False),
+    spec: Path = typer.Argument(
+        ...,
+        help="The network's spec file, or a run directory (its final_spec.json).",
+        show_default=False,
+    ),
     weights: Path | None = typer.Option(
         None, "--weights", "-w", help="Checkpoint ({'state_dict': ..., 'spec': ...})."
     ),
@@ -84,13 +88,13 @@ def eval_cmd(
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of --random-init."),
     records: bool = typer.Option(False, "--records", help="Per-sample records in JSON."),
+    step: int | None = ARCH_STEP_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Pose accuracy of a network: ADD(-S) per object and mean, or SPEED+ scores."""
     from archtools.data.layouts import POSE_LAYOUTS, open_layout
     from archtools.pose.decode import KINDS
     from archtools.pose.pnp import PNP_METHODS
-    from archtools.spec import load_spec
 
     _check_choice(layout, POSE_LAYOUTS, "--layout")
     _check_choice(decode, ("argmax", "soft_argmax"), "--decode")
@@ -104,7 +108,7 @@ def eval_cmd(
         )
     if batch_size < 1:
         raise ArchtoolsError(f"must be >= 1, got {batch_size}", where="--batch-size")
-    arch = load_spec(spec)
+    arch = architecture(spec, step)
     h, w, k = arch.input.height, arch.input.width, arch.keypoints
     dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split, limit=n,
                           obj_ids=objects or None)  # fmt: skip

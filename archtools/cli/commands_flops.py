@@ -11,7 +11,14 @@ from pathlib import Path
 
 import typer
 
-from archtools.cli.common import CONVENTION_OPTION, FORMAT_OPTION, RESOLUTION_HELP
+from archtools.cli.common import (
+    ARCH_STEP_OPTION,
+    ARCH_THRESHOLD_OPTION,
+    CONVENTION_OPTION,
+    FORMAT_OPTION,
+    RESOLUTION_HELP,
+    architecture,
+)
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsFailure
 
@@ -21,7 +28,11 @@ app = typer.Typer()
 
 @app.command("flops")
 def flops(
-    spec: Path = typer.Argument(..., help="Discrete-architecture spec (archtools.arch/1 JSON)."),
+    spec: Path = typer.Argument(
+        ...,
+        help="Discrete-architecture spec (archtools.arch/1 JSON), or a run directory (its "
+        "final_spec.json; --step/--threshold: a trace step, unfitted).",
+    ),
     resolution: str | None = typer.Option(
         None, "--resolution", "-r", help=RESOLUTION_HELP + " Default: the spec's input."
     ),
@@ -43,14 +54,15 @@ def flops(
         "--verify",
         help="Also build the network, trace it with fvcore and exit 1 on any mismatch.",
     ),
+    step: int | None = ARCH_STEP_OPTION,
+    threshold: float | None = ARCH_THRESHOLD_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Per-layer FLOPs, params and share of total of a spec, analytic (no torch)."""
     from archtools.flops import get_convention
     from archtools.space.macro import parse_resolution
-    from archtools.spec import load_spec
 
-    sp = load_spec(spec)
+    sp = architecture(spec, step, threshold)
     h, w = parse_resolution(resolution) if resolution else (sp.input.height, sp.input.width)
     if compare:
         from archtools.flops.compare import compare_dialects

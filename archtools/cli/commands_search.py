@@ -31,7 +31,7 @@ from archtools.cli.commands_data import (
     SUBSET_OPTION,
     data_block,
 )
-from archtools.cli.common import CONVENTION_HELP, FORMAT_OPTION
+from archtools.cli.common import ARCH_STEP_OPTION, CONVENTION_HELP, FORMAT_OPTION, architecture
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
 
@@ -151,7 +151,7 @@ def search(
         "why), fused or naive.",
     ),
     convention: str | None = typer.Option(
-        None, "--convention", "-c", help=CONVENTION_HELP + " Counts the budget and the hinge."
+        None, "--convention", help=CONVENTION_HELP + " Counts the budget and the hinge."
     ),
     resume: bool = RESUME_OPTION,
     restart: bool = RESTART_OPTION,
@@ -207,7 +207,11 @@ def search(
 
 @app.command("train")
 def train(
-    spec_path: Path = typer.Argument(..., metavar="SPEC", help="Spec JSON of the network."),
+    spec_path: Path = typer.Argument(
+        ...,
+        metavar="SPEC",
+        help="Spec JSON of the network, or a search's run directory (its final_spec.json).",
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt at the end)."),
     config: Path | None = CONFIG_OPTION,
     resolution: str | None = typer.Option(
@@ -226,14 +230,14 @@ def train(
     subset: float | None = SUBSET_OPTION,
     sets: list[str] | None = SET_OPTION,
     progress: bool | None = PROGRESS_OPTION,
+    step: int | None = ARCH_STEP_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Train the discrete network of SPEC on the search's data; write model.pt."""
     from archtools.search.config import build_train_config as build
     from archtools.search.train import train_network
-    from archtools.spec import load_spec
 
-    spec = load_spec(spec_path)
+    spec = architecture(spec_path, step)
     flags = {"batch_size": batch_size, "seed": seed,
              "data": data_block(data, layout, objects, split, subset)}  # fmt: skip
     over = _overrides(resolution, steps, epochs, sets, progress, **flags)

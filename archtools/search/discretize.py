@@ -31,9 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from archtools.budget.fit import BudgetFit, fit_to_budget
+from archtools.analysis.final import SelectionInputs, decide, fit_summary
+from archtools.budget.fit import BudgetFit
 from archtools.errors import ArchtoolsError
-from archtools.flops import DEFAULT_CONVENTION, GFLOP, expected_flops, space_costs
+from archtools.flops import DEFAULT_CONVENTION, space_costs
 from archtools.space.arch import Arch
 from archtools.space.candidates import NUM_CANDIDATES, NUM_FUSIONS
 from archtools.space.macro import NUM_LAYERS
@@ -85,32 +86,17 @@ class Discretization:
         spec: the spec (fitted when ``fit`` is not None; ``meta["fit"]`` = :meth:`as_dict`).
         expected_gflops: the expected GFLOPs of the weights (fusion at its probabilities).
         fit: the fit (None without a budget).
+        inputs: what it was decided from (``final_selection.json`` of a finished search).
     """
 
     spec: ArchSpec
     expected_gflops: float
     fit: BudgetFit | None
+    inputs: SelectionInputs | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """Expected, thresholded and fitted GFLOPs side by side, gaps relative to the budget."""
         return fit_summary(self.expected_gflops, self.fit)
-
-
-def fit_summary(expected_gflops: float, fit: BudgetFit | None) -> dict[str, Any]:
-    """Expected, thresholded and fitted GFLOPs side by side, gaps relative to the budget."""
-    if fit is None:
-        return {"fit": None, "expected_gflops": round(expected_gflops, 6)}
-    d = fit.as_dict()
-    b = d["budget_gflops"]
-    head = {
-        "fit": d.pop("fit"),
-        "budget_gflops": d.pop("budget_gflops"),
-        "expected_gflops": round(expected_gflops, 6),
-        "thresholded_gflops": d.pop("thresholded_gflops"),
-        "fitted_gflops": d.pop("fitted_gflops"),
-        "expected_gap": round((expected_gflops - b) / b, 6),
-    }
-    return {**head, **d}
 
 
 def supernet_discretization(
@@ -142,27 +128,28 @@ def supernet_discretization(
     with torch.no_grad():
         w = supernet.candidate_weights().detach().float().cpu().numpy()
         p = supernet.fusion_probs().detach().float().cpu().numpy()
-    held = supernet.mask.cpu().numpy()
-    fheld = supernet.fusion_mask.cpu().numpy()
     gate = supernet.gate
-    arch = discretize(w, p, held, fheld, selection=gate.selection, threshold=threshold)
     info = {"gate": gate.name, "selection": gate.selection, "threshold": threshold, **(meta or {})}
-    costs = space_costs(height, width, supernet.keypoints, convention)
-    expected = float(expected_flops(costs, w.astype(np.float64), p.astype(np.float64))) / GFLOP
     budget = budget_gflops if budget_gflops is not None else info.get("budget_gflops")
-    result = None
-    if budget is not None:
-        result = fit_to_budget(
-            arch, w, p, int(np.floor(float(budget) * GFLOP)), costs,
-            held=held, fusion_held=fheld, mode=fit or "budget",
-        )
-        arch = result.arch
-    if result is not None:
-        info["fit"] = fit_summary(expected, result)
-    spec = ArchSpec.from_arch(
-        arch, name=name, height=height, width=width, keypoints=supernet.keypoints, meta=info
+    inputs = SelectionInputs(
+        w.astype(np.float64),  # the float32 values, exactly
+        p.astype(np.float64),
+        supernet.mask.cpu().numpy().astype(bool),
+        supernet.fusion_mask.cpu().numpy().astype(bool),
+        selection=gate.selection,
+        threshold=threshold,
+        step=int(info.get("step", 0)),
+        fit=fit,
+        budget_gflops=None if budget is None else float(budget),
+        convention=convention,
     )
-    return Discretization(spec, expected, result)
+    made = decide(inputs, height, width, supernet.keypoints)
+    if made.fit is not None:
+        info["fit"] = fit_summary(made.expected_gflops, made.fit)
+    spec = ArchSpec.from_arch(
+        made.arch, name=name, height=height, width=width, keypoints=supernet.keypoints, meta=info
+    )
+    return Discretization(spec, made.expected_gflops, made.fit, inputs)
 
 
 def supernet_spec(

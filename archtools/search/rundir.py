@@ -37,6 +37,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Literal
 
+from archtools.analysis.final import FINAL_SELECTION_NAME
 from archtools.analysis.runinfo import FINAL_SPEC_NAME, RUN_FORMAT, RUN_NAME
 from archtools.errors import ArchtoolsError
 from archtools.search.checkpoint import CHECKPOINT_DIR, last_checkpoint_path
@@ -49,7 +50,8 @@ LOCK_NAME = ".lock"
 SPEC_NAME = "spec.json"
 MODEL_NAME = "model.pt"
 RUN_FILES = (
-    CONFIG_NAME, GATES_NAME, SCALARS_NAME, FINAL_SPEC_NAME, RUN_NAME, SPEC_NAME, MODEL_NAME,
+    CONFIG_NAME, GATES_NAME, SCALARS_NAME, FINAL_SPEC_NAME, FINAL_SELECTION_NAME, RUN_NAME,
+    SPEC_NAME, MODEL_NAME,
 )  # fmt: skip
 """Every file a search or a training run writes at the top of its directory."""
 

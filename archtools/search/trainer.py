@@ -29,11 +29,14 @@ the ``active`` column counts, on the device, the candidates the threshold rule o
 for softmax gates), before any fit to the budget; the (fitted) spec is built at checkpoints
 and at the end. Run directory: ``config.yaml``
 (resolved), ``gates.csv`` and ``scalars.csv``, ``checkpoints/last.pt`` (atomic),
-``final_spec.json`` and ``run.json`` (a summary: status, steps, timing, budget, final FLOPs,
-world size, ``objective`` and ``discretization``: :func:`archtools.search.discretize.run_fields`,
-and ``impl``: the implementation :func:`archtools.nn.backend.choose_impl` chose
-for the device and AMP dtype, with its reason). Set-up, AMP, the non-finite stop, checkpoints,
-resume and SIGTERM are the shared loop's (:mod:`archtools.search.loop`).
+``final_spec.json`` with the inputs it was decided from beside it (``final_selection.json``:
+the weights after the last architecture update, at full precision; read by ``archtools
+discretize RUN``, :mod:`archtools.analysis.final`) and ``run.json`` (a summary: status, steps,
+timing, budget, final FLOPs, world size, ``objective`` and ``discretization``:
+:func:`archtools.search.discretize.run_fields`, and ``impl``: the implementation
+:func:`archtools.nn.backend.choose_impl` chose for the device and AMP dtype, with its
+reason). Set-up, AMP, the non-finite stop, checkpoints, resume and SIGTERM are the shared
+loop's (:mod:`archtools.search.loop`).
 
 Example:
     >>> from archtools.search.config import build_search_config
@@ -61,7 +64,7 @@ from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
 from archtools.search.data import BatchOrder, batch_order, config_splits, data_summary
-from archtools.search.discretize import run_fields, supernet_spec
+from archtools.search.discretize import Discretization, run_fields, supernet_discretization
 from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.memory import plan_for_run, recompute_layers
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
@@ -456,6 +459,10 @@ class Search(RunLoop):
     # -- the run -----------------------------------------------------------------------------
     def spec(self) -> ArchSpec:
         """The current discretisation as a spec (provenance in ``meta``)."""
+        return self.discretization().spec
+
+    def discretization(self) -> Discretization:
+        """The current discretisation: the spec and the inputs it was decided from."""
         cfg = self.cfg
         meta = {
             "source": "archtools search",
@@ -465,7 +472,7 @@ class Search(RunLoop):
             "seed": cfg.seed,
             "gate_config": cfg.gate,
         }
-        return supernet_spec(
+        return supernet_discretization(
             self.supernet,
             height=cfg.height,
             width=cfg.width,
@@ -535,8 +542,11 @@ class Search(RunLoop):
             note = f"the run is already complete ({self.step} steps): nothing was changed"
             return SearchResult(self.run_dir, spec, saved, note)
         self.hooks.phase("discretize", self.step)
-        spec = self.spec()
-        if self.rt.is_main:
+        disc = self.discretization()
+        spec = disc.spec
+        if self.rt.is_main:  # the inputs first: a final spec always has its inputs beside it
+            assert disc.inputs is not None
+            disc.inputs.write(self.run_dir)
             save_spec(spec, self.run_dir / FINAL_SPEC_NAME)
         self.hooks.phase("report", self.step)
         summary = self.write_summary("complete")
