@@ -12,7 +12,7 @@ STAMP := $(VENV)/.archtools-installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q torch==2.13.0
-	DS_BUILD_OPS=0 $(PY) -m pip install -q torch==2.13.0 -e '.[dev,counters,slurm]'
+	DS_BUILD_OPS=0 $(PY) -m pip install -q torch==2.13.0 -e '.[dev,counters,slurm,deploy]'
 	touch $(STAMP)
 
 demo: $(STAMP)
