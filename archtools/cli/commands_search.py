@@ -114,6 +114,17 @@ def _is_main() -> bool:
     return os.environ.get("RANK", "0") == "0"
 
 
+def _checkpoint_rows(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    """``run.json``'s ``checkpoint``: what the finished run kept, sizes before and after."""
+    ck = summary.get("checkpoint")
+    if not isinstance(ck, dict):
+        return []
+    mb = f"{ck['bytes_before'] / 1e6:.1f} MB -> {ck['bytes_after'] / 1e6:.1f} MB"
+    what = {"last": "all kept (optimiser state too)", "weights": "weights kept, optimiser "
+            "state dropped", "none": "removed"}.get(ck["keep"], ck["keep"])  # fmt: skip
+    return [("checkpoint", f"{what}: {mb} (keep_checkpoint: {ck['keep']})")]
+
+
 def _note(note: str | None) -> None:
     if note and _is_main():
         typer.echo(f"note: {note}", err=True)
@@ -199,6 +210,7 @@ def search(
                     ("final spec (GFLOPs)", f"{s['final']['spec_gflops']:.6g}"),
                     ("active candidates", str(s["final"]["active_candidates"])),
                     ("wall (s)", f"{s['wall_s']:.1f}"),
+                    *_checkpoint_rows(s),
                 ],
             ),
             fmt,
@@ -257,6 +269,7 @@ def train(
                     ("steps", f"{s['steps_done']} / {s['steps_total']}"),
                     ("validation loss", f"{result.loss_val:.6g}"),
                     ("model", str(out / "model.pt")),
+                    *_checkpoint_rows(s),
                 ],
             ),
             fmt,

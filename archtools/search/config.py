@@ -108,6 +108,11 @@ class RunConfig(BaseModel):
     )
     num_threads: int | None = Field(None, ge=1)
     checkpoint_every: int = Field(10, ge=1)
+    keep_checkpoint: Literal["last", "weights", "none"] = Field(
+        "weights",
+        description="what a finished run keeps of checkpoints/last.pt: last (all of it, the "
+        "optimiser state too), weights (the weights alone) or none (archtools.search.loop)",
+    )
     log_every: int = Field(
         10, ge=1, description="steps between copies of the trace values off the device"
     )

@@ -17,6 +17,11 @@
   weights into the model, the optimiser state onto its parameters' device (``load_state_dict``
   does that), the torch/numpy RNG states stay CPU tensors, each rank's CUDA RNG state goes to
   its device. A resume of a finished run changes nothing (``RunLoop.finished``);
+- **the final checkpoint**: a finished run keeps what ``keep_checkpoint`` says of
+  ``checkpoints/last.pt`` (:func:`keep_final_checkpoint`): ``weights`` (the default: the
+  weights alone, the optimiser and scaler state dropped), ``last`` (all of it) or ``none``;
+  ``run.json``'s ``checkpoint`` states it with the sizes before and after. A resume of the
+  finished run still says that it is complete;
 - **SIGTERM** (a preempted job): the loop ends the step it is in (under DDP the ranks agree
   at the next ``log_every`` step), writes a checkpoint and stops with :class:`RunStopped`;
   ``--resume`` continues.
@@ -60,6 +65,36 @@ from archtools.search.checkpoint import (
 from archtools.search.config import RunConfig
 from archtools.search.rundir import RUN_FORMAT, RUN_NAME, RunLock, Start, prepare_run_dir
 from archtools.search.runtime import Runtime
+
+OPTIMIZER_KEYS = ("optimizers", "scalers")
+"""Checkpoint entries only a run that goes on needs (``keep_checkpoint: weights`` drops them)."""
+
+
+def keep_final_checkpoint(run_dir: str | Path, keep: str) -> dict[str, Any]:
+    """Trim a finished run's ``checkpoints/last.pt`` to what ``keep`` says; what was done.
+
+    Args:
+        run_dir: the run directory.
+        keep: ``last`` (keep it all), ``weights`` (drop :data:`OPTIMIZER_KEYS`) or ``none``.
+
+    Returns:
+        ``{"keep", "path", "bytes_before", "bytes_after"}`` (``path`` None once removed).
+    """
+    path = last_checkpoint_path(run_dir)
+    before = path.stat().st_size if path.is_file() else 0
+    if keep == "none":
+        path.unlink(missing_ok=True)
+        if path.parent.is_dir() and not any(path.parent.iterdir()):
+            path.parent.rmdir()
+    elif keep == "weights" and path.is_file():
+        ck = load_checkpoint(path)
+        if any(k in ck for k in OPTIMIZER_KEYS):
+            for k in OPTIMIZER_KEYS:
+                ck.pop(k, None)
+            save_checkpoint(ck, path)  # atomic: the full one stays until this one is whole
+    after = path.stat().st_size if path.is_file() else 0
+    where = str(path.relative_to(Path(run_dir))) if path.is_file() else None
+    return {"keep": keep, "path": where, "bytes_before": before, "bytes_after": after}
 
 
 class RunStopped(ArchtoolsFailure):
@@ -205,13 +240,23 @@ class RunLoop:
     def begin(self) -> None:
         """Resume from the checkpoint when asked; open the outputs unless the run is done."""
         if self.how == "resume":
-            ck = load_checkpoint(last_checkpoint_path(self.run_dir))  # to the CPU
-            if ck.get("format") != self.checkpoint_format:
-                raise ArchtoolsError(
-                    f"not a {self.kind} checkpoint", where=str(last_checkpoint_path(self.run_dir))
-                )
-            self.restore(ck)
-            self.finished = self.rt.any_rank(self.step >= self.total and self._complete())
+            path = last_checkpoint_path(self.run_dir)
+            ck = load_checkpoint(path) if path.is_file() else None  # to the CPU
+            if ck is not None and ck.get("format") != self.checkpoint_format:
+                raise ArchtoolsError(f"not a {self.kind} checkpoint", where=str(path))
+            if ck is None or not all(k in ck for k in OPTIMIZER_KEYS):
+                # a finished run's trimmed checkpoint (keep_checkpoint): nothing to go on with
+                if not self.rt.any_rank(self._complete()):
+                    raise ArchtoolsError(
+                        "the checkpoint holds no optimiser state (keep_checkpoint) and the run "
+                        "is not complete: pass --restart to start it over",
+                        where=str(path),
+                    )
+                self.step = self.total if ck is None else int(ck["step"])
+                self.finished = True
+            else:
+                self.restore(ck)
+                self.finished = self.rt.any_rank(self.step >= self.total and self._complete())
         if not self.finished and self.rt.is_main:
             self.open_outputs(resume=self.how == "resume")
         self.rt.barrier()
@@ -311,6 +356,16 @@ class RunLoop:
         raise ArchtoolsFailure(message)
 
     # -- the run -----------------------------------------------------------------------------
+    def keep_checkpoint(self, summary: dict[str, Any]) -> dict[str, Any]:
+        """After the complete ``run.json``: trim the final checkpoint (``keep_checkpoint``) and
+        state it, with the sizes, in ``run.json``'s ``checkpoint`` (rank 0); the summary."""
+        if not self.rt.is_main:
+            return summary
+        kept = keep_final_checkpoint(self.run_dir, self.cfg.keep_checkpoint)
+        summary = {**summary, "checkpoint": kept}
+        atomic_write_text(self.run_dir / RUN_NAME, json.dumps(summary, indent=2) + "\n")
+        return summary
+
     def write_summary(self, status: str, failure: str | None = None) -> dict[str, Any]:
         """``run.json`` (rank 0 writes it); returns it."""
         summary = {"format": RUN_FORMAT, "kind": self.kind, **self.summary(status, failure)}

@@ -31,6 +31,7 @@ Example:
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import socket
 from pathlib import Path
@@ -152,6 +153,16 @@ def clear_run(run_dir: str | os.PathLike[str]) -> None:
         ck.rmdir()
 
 
+def _complete(run: Path) -> bool:
+    """Whether ``run.json`` says the run is complete (keep_checkpoint may have removed its
+    checkpoint)."""
+    try:
+        summary = json.loads((run / RUN_NAME).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and summary.get("status") == "complete"
+
+
 def prepare_run_dir(run_dir: str | os.PathLike[str], resume: bool, restart: bool = False) -> Start:
     """Check ``run_dir`` against the start rules (module docstring) and tidy it for the start.
 
@@ -168,7 +179,7 @@ def prepare_run_dir(run_dir: str | os.PathLike[str], resume: bool, restart: bool
         raise ArchtoolsError("give --resume or --restart, not both", where=str(run))
     found = run_files(run)
     if resume:
-        if not last_checkpoint_path(run).is_file():
+        if not last_checkpoint_path(run).is_file() and not _complete(run):
             why = (
                 f"it holds {', '.join(found)} but stopped before its first checkpoint"
                 if found

@@ -288,6 +288,6 @@ class Training(RunLoop):
                 "outputs": "logits" if cfg.task_loss == "kl" else "heatmap",
             }
             save_checkpoint(final, self.out / MODEL_NAME)
-        summary = self.write_summary("complete")
+        summary = self.keep_checkpoint(self.write_summary("complete"))
         self.rt.barrier()
         return TrainResult(self.out, self.loss_val, summary)

@@ -549,7 +549,7 @@ class Search(RunLoop):
             disc.inputs.write(self.run_dir)
             save_spec(spec, self.run_dir / FINAL_SPEC_NAME)
         self.hooks.phase("report", self.step)
-        summary = self.write_summary("complete")
+        summary = self.keep_checkpoint(self.write_summary("complete"))
         self.rt.barrier()
         return SearchResult(self.run_dir, spec, summary)
 
