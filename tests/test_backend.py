@@ -1,14 +1,13 @@
-"""archtools.nn.backend.choose_impl: the rule, from explicit device, dtype and CPU features.
+"""archtools.nn.backend.choose_impl: requests, the measured ``auto`` rule, the verdict cache.
 
-The CPU features and the availability of the native kernels are arguments, so each case
-states the machine it describes; nothing here depends on the CPU the tests run on except the
-last test, which builds a supernet from a real choice.
+The CPU features, the native kernels' availability and the timed steps (a
+:class:`~archtools.nn.backend.Probe`) are arguments, so each case states what it describes;
+the cache tests use a directory of their own (``ARCHTOOLS_CACHE_DIR``), never the user's.
 """
 
 from __future__ import annotations
 
 import json
-import re
 import typing
 from pathlib import Path
 
@@ -16,15 +15,18 @@ import pytest
 import torch
 
 from archtools.errors import ArchtoolsError
+from archtools.nn import backend
 from archtools.nn.backend import (
     ALIASES,
     IMPLS,
-    MEASURED,
     ImplChoice,
+    Probe,
+    cache_dir,
+    cache_path,
     choose_impl,
-    feature_set,
-    measured_faster,
-    measured_verdict,
+    machine_fingerprint,
+    read_cached,
+    write_cached,
 )
 from archtools.nn.fused.layer import FastMixedLayer
 from archtools.nn.supernet import Supernet
@@ -33,150 +35,111 @@ from archtools.search.config import SearchConfig, build_search_config
 AVX512 = frozenset({"sse2", "avx", "avx2", "avx512f"})
 AVX2 = frozenset({"sse2", "avx", "avx2"})
 OLD = frozenset({"sse2"})
+FAST_FUSED = Probe((2.0, 2.4), (1.0, 1.2))
+SLOW_FUSED = Probe((1.0, 1.1), (1.5, 1.6))
 
 
 def test_gpu_is_naive_unless_fused_is_requested() -> None:
     for dev in ("cuda", "cuda:1", torch.device("meta")):
-        c = choose_impl(dev, cpu_features=AVX512, native_available=True)
+        c = choose_impl(dev, cpu_features=AVX512, native_available=True, probe=FAST_FUSED)
         assert (c.impl, c.native, c.isa) == ("naive", False, None)
-        assert "never been measured faster" in c.reason
+        assert "not measured there" in c.reason
     asked = choose_impl("cuda", requested="fused", native_available=True)
     assert (asked.impl, asked.native) == ("fused", False)  # the native kernels are CPU code
     assert "CPU code" in asked.reason
 
 
-@pytest.mark.parametrize(
-    ("features", "size", "impl", "isa"),
-    [
-        (AVX512, (128, 128), "fused", "avx512"),  # measured 3.0-3.6x
-        (AVX512, (512, 512), "naive", None),  # never measured that large
-        (AVX2, (64, 64), "fused", "avx2"),  # the whole search step measured faster
-        (AVX2, (96, 96), "fused", "avx2"),
-        (AVX2, (100, 100), "naive", None),  # the nearest size above, 112x112, was not faster
-        (AVX2, (128, 128), "naive", None),  # the whole search step measured slower
-        (AVX2, (256, 256), "naive", None),  # larger than a size measured slower
-        (OLD, (64, 64), "naive", None),  # never measured
-    ],
-)
-def test_cpu_with_native_kernels(
-    features: frozenset[str], size: tuple[int, int], impl: str, isa: str | None,
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:  # fmt: skip
-    monkeypatch.delenv("ARCHTOOLS_NATIVE_ISA", raising=False)  # the environment, not code
-    c = choose_impl("cpu", torch.float32, cpu_features=features, native_available=True,
-                    size=size)  # fmt: skip
-    assert (c.impl, c.isa) == (impl, isa)
-    assert c.native == (impl == "fused")
-    verdict = measured_verdict(feature_set(features), True, size)
-    assert verdict.fused == (impl == "fused")
-    assert verdict.why in c.reason
-    if verdict.basis is not None:
-        assert verdict.basis.figure in c.reason
+@pytest.mark.parametrize(("probe", "impl"), [(FAST_FUSED, "fused"), (SLOW_FUSED, "naive")])
+def test_auto_takes_the_faster_median_step(probe: Probe, impl: str) -> None:
+    for features, native in ((AVX2, True), (AVX512, True), (OLD, False)):
+        c = choose_impl("cpu", cpu_features=features, native_available=native, probe=probe)
+        assert c.impl == impl and c.requested == "auto"
+        assert c.native == (native and impl == "fused")
+        assert c.probe == probe.as_dict()  # run.json's figures
+        naive, fused = probe.step_s("naive"), probe.step_s("fused")
+        assert naive is not None and fused is not None
+        assert f"naive {naive:.3g} s/step" in c.reason and f"fused {fused:.3g} s/step" in c.reason
 
 
-def test_the_rule_follows_the_table_at_every_measured_size() -> None:
-    """At each size measured and between them, auto is fused exactly when no measurement at
-    that size or smaller was slower and every one at the nearest measured size at or above
-    it was faster."""
-    for m in MEASURED:
-        rows = [r for r in MEASURED if (r.cpu, r.native, r.amp) == (m.cpu, m.native, m.amp)]
-        for side in (m.size, m.size - 1, m.size // 2):
-            slower = any(r.size <= side and r.speedup <= 1 for r in rows)
-            nearest = min(r.size for r in rows if r.size >= side)
-            faster = all(r.speedup > 1 for r in rows if r.size == nearest)
-            v = measured_verdict(m.cpu, m.native, (side, side), m.amp)
-            assert v.fused == (faster and not slower), (m, side)
-        if m.speedup <= 1:  # a size measured slower is never fused, nor anything larger
-            assert not measured_verdict(m.cpu, m.native, m.size, m.amp).fused
-            assert not measured_verdict(m.cpu, m.native, m.size - 1, m.amp).fused
-            assert not measured_verdict(m.cpu, m.native, 2 * m.size, m.amp).fused
+def test_probe_figures() -> None:
+    p = Probe((3.0, 1.0, 2.0), (1.0,), errors={})
+    assert p.step_s("naive") == 2.0 and p.faster == "fused" and p.speedup == 2.0
+    failed = Probe((1.0,), (), errors={"fused": "RuntimeError: out of memory"})
+    assert failed.faster == "naive" and failed.speedup is None
+    c = choose_impl("cpu", native_available=True, probe=failed)
+    assert c.impl == "naive" and "fused failed: RuntimeError" in c.reason
+    assert Probe((), (1.0,)).faster == "fused"
 
 
-def test_size_is_compared_by_pixels_and_none_needs_every_size_faster() -> None:
-    # 96x96 has as many pixels as 72x128: the same verdict
-    assert measured_verdict("avx2", True, (72, 128)) == measured_verdict("avx2", True, 96)
-    no_size = measured_verdict("avx2", True)
-    rows = [m for m in MEASURED if (m.cpu, m.native, m.amp) == ("avx2", True, "off")]
-    assert no_size.fused == all(m.speedup > 1 for m in rows)
-    assert measured_verdict("avx512", True).fused == all(
-        m.speedup > 1 for m in MEASURED if (m.cpu, m.native, m.amp) == ("avx512", True, "off")
-    )
-
-
-def test_autocast_has_its_own_measurements() -> None:
-    bf16 = [m for m in MEASURED if m.amp == "bf16"]
-    assert bf16, "the bf16 whole-step figures are part of the table"
-    for m in bf16:
-        c = choose_impl("cpu", cpu_features=AVX2 if m.cpu == "avx2" else AVX512,
-                        native_available=m.native, size=(m.size, m.size), amp="bf16")  # fmt: skip
-        assert (c.impl == "fused") == (m.speedup > 1) and "amp bf16" in c.reason
-    # an autocast mode never measured on this CPU: naive
-    c = choose_impl("cpu", cpu_features=AVX512, native_available=True, size=(64, 64), amp="bf16")
-    assert c.impl == "naive" and "not measured" in c.reason
-
-
-def test_cpu_without_native_kernels_follows_the_measurement() -> None:
-    for features in (AVX512, AVX2, OLD):
-        for size in ((64, 64), (128, 128)):
-            c = choose_impl("cpu", cpu_features=features, native_available=False, size=size)
-            assert not c.native and c.isa is None
-            hit = measured_faster(feature_set(features), False, size)
-            assert c.impl == ("fused" if hit is not None else "naive"), (features, c)
-
-
-def test_avx2_build_on_an_avx512_cpu_counts_as_avx2(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("ARCHTOOLS_NATIVE_ISA", "avx2")  # the -mno-avx512f build
-    for size in ((64, 64), (128, 128)):
-        c = choose_impl("cpu", cpu_features=AVX512, native_available=True, size=size)
-        assert c.impl == ("fused" if measured_faster("avx2", True, size) else "naive")
-        assert "CPU avx2" in c.reason
-
-
-def test_float64_and_unmeasured_modes_pick_naive() -> None:
-    c = choose_impl("cpu", torch.float64, cpu_features=AVX512, native_available=True)
+def test_nothing_measured_float64_and_requests() -> None:
+    c = choose_impl("cpu", cpu_features=AVX2, native_available=True)
+    assert c.impl == "naive" and "nothing measured" in c.reason and c.probe is None
+    c = choose_impl("cpu", torch.float64, cpu_features=AVX512, native_available=True,
+                    probe=FAST_FUSED)  # fmt: skip
     assert c.impl == "naive" and "float32" in c.reason
-    c = choose_impl("cpu", activations="all", cpu_features=AVX512, native_available=True)
-    assert c.impl == "naive" and "activations=lean" in c.reason
     asked = choose_impl("cpu", torch.float64, "fused", cpu_features=AVX512, native_available=True)
     assert (asked.impl, asked.native) == ("fused", False)
-
-
-def test_requests_and_aliases() -> None:
-    assert choose_impl("cpu", requested="naive", native_available=True).impl == "naive"
+    assert choose_impl("cpu", requested="naive", probe=FAST_FUSED).impl == "naive"
     old = choose_impl("cpu", requested="fast", cpu_features=OLD, native_available=True)
     assert (old.impl, old.requested, old.native) == ("fused", "fused", True)
     with pytest.raises(ArchtoolsError, match="impl must be one of auto, naive, fused, fast"):
         choose_impl("cpu", requested="quick")
-    d = old.as_dict()
-    assert set(d) == {"impl", "native", "isa", "reason", "requested", "device"}
-    assert d["device"] == "cpu"
+    assert set(old.as_dict()) == {"impl", "native", "isa", "reason", "requested", "device",
+                                  "probe"}  # fmt: skip
 
 
-def test_measurement_table_is_complete_and_each_row_is_in_its_report() -> None:
-    assert {(m.cpu, m.native) for m in MEASURED} >= {("avx512", True), ("avx2", True),
-                                                     ("avx2", False)}  # fmt: skip
-    root = Path(__file__).resolve().parents[1]
-    for m in MEASURED:
-        assert m.speedup > 0 and m.command and m.amp in ("off", "bf16")
-        reports = re.findall(r"reports/[\w./-]+\.md", m.where)
-        assert reports, m
-        text = "".join((root / r).read_text() for r in reports)
-        assert f"{m.speedup:.2f}" in text, (m, reports)  # the figure is the report's
-        # where the bench wrote its figures beside the report, the row is their lowest ratio
-        lows, all_runs = [], []
-        for r in reports:
-            figures = root / Path(r).with_suffix(".json")
-            if figures.is_file():
-                got = json.loads(figures.read_text())["impl"]["speedups"].get(f"{m.size}-{m.amp}")
-                if got is not None:
-                    runs = got.get("runs", [got])
-                    lows += [min(x["speedup"], x["speedup_pairs"]) for x in runs]
-                    all_runs += runs
-        if lows:
-            assert round(min(lows), 2) == m.speedup, (m, lows)
-            # and the figure's range is the runs' range (ratios and paired ratios)
-            highs = [max(x["speedup"], x["speedup_pairs"]) for x in all_runs]
-            assert m.figure.startswith(f"{min(lows):.2f}-{max(highs):.2f}x"), (m, highs)
+def test_avx2_build_on_an_avx512_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ARCHTOOLS_NATIVE_ISA", "avx2")  # the -mno-avx512f build
+    c = choose_impl("cpu", cpu_features=AVX512, native_available=True, probe=FAST_FUSED)
+    assert (c.impl, c.isa) == ("fused", "avx2")
+
+
+def test_no_table_of_figures_in_the_code() -> None:
+    assert not hasattr(backend, "MEASURED")
+
+
+def test_cache_dir_follows_the_environment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("ARCHTOOLS_CACHE_DIR", str(tmp_path / "c"))
+    assert cache_dir() == tmp_path / "c" / "impl"
+    monkeypatch.delenv("ARCHTOOLS_CACHE_DIR")
+    assert cache_dir() == Path.home() / ".cache" / "archtools" / "impl"
+
+
+def test_cache_round_trip_and_what_it_refuses(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("ARCHTOOLS_CACHE_DIR", str(tmp_path))
+    machine, shape = machine_fingerprint(2), {"height": 64, "batch_size": 4}
+    assert read_cached(machine, shape) is None
+    path = write_cached(machine, shape, FAST_FUSED)
+    assert path == cache_path(machine, shape) and path.parent == tmp_path / "impl"
+    got = read_cached(machine, shape)
+    assert got is not None and got.cached and got.cache_file == str(path)
+    assert (got.naive_s, got.fused_s, got.faster) == (FAST_FUSED.naive_s, FAST_FUSED.fused_s,
+                                                      "fused")  # fmt: skip
+    # another thread count, torch or shape is another verdict
+    assert read_cached({**machine, "threads": 1}, shape) is None
+    assert read_cached({**machine, "torch": "0.0"}, shape) is None
+    assert read_cached(machine, {**shape, "batch_size": 8}) is None
+    # a damaged, edited or oversized file counts as none (the run times again)
+    doc = json.loads(path.read_text())
+    for bad in ("{oops", json.dumps({**doc, "naive_s": ["x"]}), json.dumps({**doc, "shape": {}}),
+                json.dumps({**doc, "format": "other/1"}), json.dumps(doc) + " " * (1 << 16)):
+        path.write_text(bad)
+        assert read_cached(machine, shape) is None
+    # a cache that cannot be written leaves the run alone
+    monkeypatch.setenv("ARCHTOOLS_CACHE_DIR", str(path))  # a file, not a directory
+    assert write_cached(machine, shape, FAST_FUSED) is None
+
+
+def test_fingerprint_names_the_machine(monkeypatch: pytest.MonkeyPatch) -> None:
+    fp = machine_fingerprint()
+    assert fp["threads"] == torch.get_num_threads() and fp["torch"] == torch.__version__
+    assert fp["cpu"] and len(fp["features"]) == 16
+    monkeypatch.setenv("ARCHTOOLS_NATIVE", "0")
+    assert machine_fingerprint()["native"].startswith("off")
 
 
 def test_config_accepts_the_impl_names() -> None:
@@ -198,5 +161,3 @@ def test_supernet_takes_a_choice() -> None:
     naive = Supernet(9, allowed=["k3_e1_g3", "skip"], impl=ImplChoice(
         "naive", False, None, "test", "naive", "cpu"))  # fmt: skip
     assert not isinstance(naive.net.layers[0], FastMixedLayer)
-    auto = Supernet(9, allowed=["k3_e1_g3", "skip"], device="cuda")  # chosen for a GPU
-    assert auto.impl == "naive" and auto.choice.device == "cuda"

@@ -203,17 +203,18 @@ def test_cuda_settings_are_left_alone_off_cuda() -> None:
     assert (torch.backends.cudnn.benchmark, torch.get_float32_matmul_precision()) == before
 
 
-@pytest.mark.parametrize(("size", "amp"), [(32, "off"), (128, "off"), (128, "bf16")])
-def test_auto_impl_is_chosen_for_the_runs_size_and_amp(tmp_path: Path, size: int, amp: str) -> None:
-    from archtools.nn.backend import choose_impl
-
-    cfg = build_search_config({**TINY, "height": size, "width": size, "steps": 1, "amp": amp})
+@pytest.mark.parametrize("amp", ["off", "bf16"])
+def test_auto_impl_of_a_short_run_without_a_verdict_is_naive(
+    tmp_path: Path, amp: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a run too short to time both implementations (archtools.search.implprobe; the probe
+    # itself: tests/test_implprobe.py) and no cached verdict for its shape: naive
+    monkeypatch.setenv("ARCHTOOLS_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = build_search_config({**TINY, "steps": 1, "amp": amp})
     search = Search(cfg, tmp_path / "run")
     try:
-        expected = choose_impl("cpu", torch.float32, "auto", cfg.activations,
-                               size=(size, size), amp=amp)  # fmt: skip
-        assert search.impl == expected  # the same rule, given this run's size and autocast
-        assert search.supernet.impl == expected.impl
-        assert f"amp {amp}" in search.impl.reason
+        assert (search.impl.impl, search.impl.requested, search.impl.probe) == (
+            "naive", "auto", None)  # fmt: skip
+        assert search.supernet.impl == "naive" and "too short" in search.impl.reason
     finally:
         search.lock.release()

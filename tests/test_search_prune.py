@@ -33,7 +33,7 @@ PRUNE: dict[str, Any] = {
     "num_threads": 1, "progress": False, "candidates": ["k3_e1_g3", "k5_e3_g5", "skip"],
     "fusions": ["simple"], "steps": 10, "checkpoint_every": 3, "flops_unit": "budget",
     "lambda_start": 50.0, "lambda_end": 50.0, "lr_arch_start": 0.4, "lr_arch_end": 0.4,
-    "budget_fraction": 0.1, "prune_threshold": 0.3, "prune_patience": 1,
+    "budget_fraction": 0.1, "prune_threshold": 0.3, "prune_patience": 1, "impl": "fused",
 }  # fmt: skip
 """At 32 x 32 and batch 2 the deep layers normalise two values per channel, so float32
 rounding moves this search's gates by up to ~20% (float32 against float64 gradients: 0.20 for

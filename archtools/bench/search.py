@@ -20,9 +20,11 @@ float32 and under bf16 autocast (``amp: bf16``), at the input sizes asked (defau
 (one step each, then the next round: :func:`archtools.bench.supernet._run_paced`), so a drift
 of the shared machine reaches all alike; each is a fresh interpreter with the process
 settings of ``archtools search``. A child whose step fails (e.g. an implementation that
-crashes under autocast) reports the error and takes no more steps. These figures are what
-``impl: auto`` rests on (:data:`archtools.nn.backend.MEASURED`; this round's are in
-``reports/bench-impl.md``). Figures go to the Markdown report and beside it as JSON.
+crashes under autocast) reports the error and takes no more steps. Figures go to the
+Markdown report and beside it as JSON, and each size and autocast's timed steps to the cache
+of verdicts that ``impl: auto`` reads (:func:`archtools.nn.backend.write_cached`, the machine
+fingerprint and run shape the children report), so a search of that shape on this machine
+takes the bench's verdict instead of timing both itself.
 
 Example:
     >>> t = expected_targets(64)
@@ -253,6 +255,13 @@ def _step_child(args: dict[str, Any]) -> dict[str, Any]:
                 continue
             walls.append(time.perf_counter() - t)
         choice = None if search is None else search.impl.as_dict()
+        machine = shape = None
+        if search is not None:  # what a search of this shape looks the verdict up by
+            from archtools.nn.backend import machine_fingerprint
+            from archtools.search.implprobe import run_shape
+
+            machine = machine_fingerprint()
+            shape = run_shape(search.cfg, search.rt.amp, search.rt.world)
         if search is not None:
             search.lock.release()  # a run releases it at its end; here steps are taken by hand
     timed = walls[args["warmup"] :]
@@ -261,7 +270,7 @@ def _step_child(args: dict[str, Any]) -> dict[str, Any]:
         "device": device, "kind": f"{args['impl']}-{args['amp']}", "threads": args["threads"],
         "step_s": statistics.median(timed) if timed else None, "steps_s": timed,
         "starts": starts, "error": error, "peak_mib": _rss_mib(), "base_mib": base,
-        "process_settings": settings, "choice": choice,
+        "process_settings": settings, "choice": choice, "machine": machine, "shape": shape,
     }  # fmt: skip
     if cuda:
         res["cuda_peak_bytes"] = torch.cuda.max_memory_allocated()
@@ -288,10 +297,10 @@ def run_step_bench(
     ``repeat`` runs the whole set that many times (every size once, then again), each time
     in fresh children. Per size and autocast the result holds each run's ratio of the
     median step times (``speedup``) and the median of the ratios of the steps taken one after
-    the other (``speedup_pairs``), and ``lowest``: the lowest of all of them, the figure
-    :data:`archtools.nn.backend.MEASURED` takes. ``batch`` and ``extra`` (more config keys,
-    e.g. a restricted ``candidates`` list) are for quick runs; the report's figures use the
-    defaults.
+    the other (``speedup_pairs``), and ``lowest``: the lowest of all of them; ``cached``
+    lists the verdict files written (:func:`cache_verdicts`). ``batch`` and ``extra`` (more
+    config keys, e.g. a restricted ``candidates`` list) are for quick runs; the report's
+    figures use the defaults.
     """
     from archtools.bench.supernet import _run_paced, cpu_info
 
@@ -321,7 +330,41 @@ def run_step_bench(
                 low = min(min(r["speedup"], r["speedup_pairs"]) for r in runs)
                 ratios[f"{size}-{amp}"] = {**runs[0], "runs": runs, "lowest": low}
     return {"rows": rows, "speedups": ratios, "steps": steps, "warmup": warmup, "batch": batch,
-            "threads": threads, "cpu": cpu_info(), "repeat": repeat}  # fmt: skip
+            "threads": threads, "cpu": cpu_info(), "repeat": repeat,
+            "cached": cache_verdicts(rows, warmup)}  # fmt: skip
+
+
+def cache_verdicts(rows: list[dict[str, Any]], warmup: int) -> list[str]:
+    """Write each size and autocast's timed steps (every run's) as the cached verdict.
+
+    Only where the naive and fused children report the same machine fingerprint and run
+    shape; a child that failed counts as an implementation without steps.
+
+    Returns:
+        The files written.
+    """
+    from archtools.nn.backend import Probe, write_cached
+
+    written = []
+    for key in dict.fromkeys((r["size"], r["amp"]) for r in rows):
+        by: dict[str, list[dict[str, Any]]] = {"naive": [], "fused": []}
+        for r in rows:
+            if (r["size"], r["amp"]) == key and r["impl"] in by:
+                by[r["impl"]].append(r)
+        group = by["naive"] + by["fused"]
+        if not by["naive"] or not by["fused"] or any(r.get("shape") is None for r in group):
+            continue
+        machine, shape = group[0]["machine"], group[0]["shape"]
+        if any((r["machine"], r["shape"]) != (machine, shape) for r in group):
+            continue
+        steps = {impl: tuple(t for r in rs for t in r["steps_s"]) for impl, rs in by.items()}
+        errors = {r["impl"]: str(r["error"]) for r in group if r["error"]}
+        probe = Probe(steps["naive"], steps["fused"], "bench", warmup=warmup, errors=errors)
+        if probe.naive_s or probe.fused_s:
+            path = write_cached(machine, shape, probe)
+            if path is not None:
+                written.append(str(path))
+    return written
 
 
 def step_report_lines(res: dict[str, Any]) -> list[str]:
@@ -354,8 +397,8 @@ def step_report_lines(res: dict[str, Any]) -> list[str]:
     lines += [
         "Naive / fused per input and autocast: each run's ratio of the median step times, "
         "then (in brackets) the median ratio of the steps taken one after the other; "
-        "**lowest** is the lowest of them all, the figure `auto` takes "
-        "(`archtools.nn.backend.MEASURED`): fused is faster where it is above 1.",
+        "**lowest** is the lowest of them all: fused is faster where it is above 1 (each "
+        "size's steps are also this machine's cached verdict for `impl: auto`).",
         "",
         "| input | amp | runs: ratio (paired) | lowest | faster |",
         "|---|---|---|---|---|",

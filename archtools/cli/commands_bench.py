@@ -120,7 +120,7 @@ def bench_search(
 ) -> None:
     """Search step (batch 8): fused vs naive, float32 and bf16, per input size; vs discrete.
 
-    The impl part's figures are what `auto` rests on (archtools.nn.backend.MEASURED).
+    The impl part's figures go to the cache `impl: auto` reads (archtools.nn.backend).
     """
     from archtools.bench.search import (
         parse_amps,

@@ -157,9 +157,9 @@ def search(
     impl: str | None = typer.Option(
         None,
         "--impl",
-        help="Supernet implementation: auto (default: archtools.nn.backend.choose_impl picks "
-        "what was measured faster for the device, CPU, input size and amp; run.json says "
-        "why), fused or naive.",
+        help="Supernet implementation: auto (default: on the CPU, both timed for a few steps "
+        "at the run's shape before step 1, or the cached verdict; run.json holds the figures), "
+        "fused or naive.",
     ),
     convention: str | None = typer.Option(
         None, "--convention", help=CONVENTION_HELP + " Counts the budget and the hinge."

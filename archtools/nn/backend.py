@@ -1,19 +1,27 @@
-"""Which supernet implementation a run uses: one function, from device, dtype and config.
+"""Which supernet implementation a run uses: measured on the spot, and remembered.
 
 :func:`choose_impl` returns an :class:`ImplChoice` (``naive`` or ``fused``, whether the
 native CPU kernels run, their instruction set, and why); the training loop passes it to
 :class:`~archtools.nn.supernet.Supernet` and records ``choice.as_dict()`` in ``run.json``.
-``auto`` picks the fused implementation only where it was measured faster than the naive
-one, for the CPU's vector features, the input size and the autocast (:data:`MEASURED`,
-the one table of those figures; the reports it names hold the runs). Both compute the same
-function: equal within float32 rounding (``tests/test_fast_supernet.py``).
+Both implementations compute the same function: equal within float32 rounding
+(``tests/test_fast_supernet.py``). Which is faster depends on the CPU, its caches, the input
+size, the batch, the candidates and the autocast (on one AVX2 EPYC the whole search step was
+1.6-1.8x faster fused at 64x64 and 0.86-0.98x at 128x128: ``reports/bench-impl.md``), so
+``auto`` does not read a table: a search times a few steps of each at its own shape before
+its first step (:mod:`archtools.search.implprobe`) and hands the figures here as a
+:class:`Probe`; the faster one is used. The verdict is cached, as cuDNN's benchmark mode,
+Triton's autotuner and FFTW's wisdom do, in ``$ARCHTOOLS_CACHE_DIR/impl`` (default
+``~/.cache/archtools/impl``, beside the native kernels' builds), one small JSON file per
+machine fingerprint (:func:`machine_fingerprint`: CPU model and features, torch threads,
+torch version, native build) and run shape; ``archtools bench search --part impl`` writes the
+same files (:func:`write_cached`).
 
 Example:
-    >>> avx2 = frozenset({"avx2"})
-    >>> c = choose_impl("cpu", cpu_features=avx2, native_available=True, size=(64, 64))
-    >>> c.impl, c.native, c.isa
-    ('fused', True, 'avx2')
-    >>> choose_impl("cpu", cpu_features=avx2, native_available=True, size=(128, 128)).impl
+    >>> p = Probe(naive_s=(2.0, 2.2), fused_s=(1.1, 1.3), source="probe", cached=False)
+    >>> c = choose_impl("cpu", native_available=True, probe=p, cpu_features=frozenset({"avx2"}))
+    >>> c.impl, c.native, c.isa, round(p.speedup, 2)
+    ('fused', True, 'avx2', 1.75)
+    >>> choose_impl("cpu").impl  # nothing measured: naive
     'naive'
     >>> choose_impl("cuda").impl
     'naive'
@@ -23,97 +31,35 @@ Example:
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
+import hashlib
+import json
+import statistics
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from archtools.errors import ArchtoolsError
+from archtools.io import atomic_write_text, loads_json, read_text_file
 from archtools.nn.fused.kernels import build
 
 IMPLS: tuple[str, ...] = ("auto", "naive", "fused")
 """Values of the ``impl`` setting."""
 ALIASES: dict[str, str] = {"fast": "fused"}
 """Older names still accepted (``impl: fast`` in configs written before ``fused``)."""
-MEASURED_ACTIVATIONS = "lean"
-"""The ``activations`` mode every figure of :data:`MEASURED` was taken with."""
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """One measured speedup of the fused supernet over the naive one (CPU, float32 weights).
-
-    Attributes:
-        cpu: the CPU's vector feature set: ``avx512`` (AVX-512F) or ``avx2`` (AVX2, no
-            AVX-512).
-        native: whether the native kernels ran (the native build's feature set is ``cpu``).
-        size: the input side timed (square inputs, ``size`` x ``size``).
-        speedup: naive step time over fused step time (for repeated runs, the lowest).
-        figure: the figure as reported.
-        command: what was timed.
-        where: the CPU and the record (a file under ``reports/``).
-        amp: the autocast of the timed steps (``off`` or ``bf16``).
-    """
-
-    cpu: str
-    native: bool
-    size: int
-    speedup: float
-    figure: str
-    command: str
-    where: str
-    amp: str = "off"
-
-
-WHOLE_STEP = "archtools bench search --part impl (the whole search step, batch 8)"
-EPYC = "AMD EPYC, AVX2, no AVX-512, 2 cores, L2 512 KiB; "
-
-MEASURED: tuple[Measurement, ...] = (
-    Measurement("avx512", True, 128, 3.01, "3.01-3.60x (median 3.43, seven runs)",
-                "archtools bench supernet --resolution 128x128 --batch-size 8",
-                "AVX-512 CPU, 2 cores; reports/bench-supernet.md"),
-    Measurement("avx2", True, 128, 1.13, "1.13-1.22x (weights step only, three runs)",
-                "archtools bench supernet --resolution 128x128 --batch-size 8",
-                "AMD EPYC, AVX2, no AVX-512, 2 cores; issue 15 (1.22x twice), "
-                "reports/bench-supernet.md; 1.13x: reports/bench-supernet-avx2.md"),
-    Measurement("avx2", True, 64, 1.75, "1.75x (44.5 s naive, 25.5 s fused)",
-                "archtools search --resolution 64x64 --steps 5",
-                "AMD EPYC, AVX2, no AVX-512, 2 cores; issue 15, reports/bench-supernet.md"),
-    # the whole search step of `archtools search` (weights + architecture step), batch 8,
-    # 2 threads: `archtools bench search --part impl`, three runs per size (two in
-    # reports/bench-impl.md, one in reports/bench-impl-runs/); the lowest ratio is the speedup
-    *(Measurement("avx2", True, size, low, figure, WHOLE_STEP, EPYC + reports)
-      for size, low, figure, reports in (
-        (64, 1.62, "1.62-1.83x (three runs)",
-         "reports/bench-impl.md, reports/bench-impl-runs/run-a.md"),
-        (96, 1.07, "1.07-1.19x (three runs)",
-         "reports/bench-impl.md, reports/bench-impl-runs/run-a.md"),
-        (112, 0.97, "0.97-1.08x (three runs: not reliably faster)",
-         "reports/bench-impl.md, reports/bench-impl-runs/run-b.md"),
-        (128, 0.86, "0.86-0.98x (three runs: fused slower)",
-         "reports/bench-impl.md, reports/bench-impl-runs/run-a.md"),
-        (192, 0.69, "0.69-0.79x (three runs: fused slower)",
-         "reports/bench-impl.md, reports/bench-impl-runs/run-b.md"),
-    )),
-    *(Measurement("avx2", True, size, x, f"{x:.2f}x (one step each)", WHOLE_STEP,
-                  EPYC + "reports/bench-search.md", amp="bf16")
-      for size, x in ((64, 8.98), (128, 5.00))),
-    # without the native kernels (ARCHTOOLS_NATIVE=0): two runs per size, one in
-    # reports/bench-impl-nonative.md, one in reports/bench-impl-runs/run-c.md. (An earlier
-    # figure, weight steps only at 64x64 batch 2 under a load of 13-18: 1.16x, is superseded;
-    # it stays in reports/bench-supernet.md.)
-    *(Measurement("avx2", False, size, low, figure, WHOLE_STEP,
-                  EPYC + "reports/bench-impl-nonative.md, reports/bench-impl-runs/run-c.md")
-      for size, low, figure in ((64, 0.77, "0.77-0.91x (two runs: fused slower)"),
-                                (128, 0.72, "0.72-0.83x (two runs: fused slower)"))),
-)  # fmt: skip
-"""Every measurement the rule of :func:`choose_impl` rests on (CPU only: the fused path has
-never been measured faster on a GPU). The runs are in the reports each row names."""
+PROBE_WARMUP = 1
+"""Untimed steps of each implementation before the timed ones (first-call costs)."""
+PROBE_STEPS = 2
+"""Timed weight + architecture steps of each implementation."""
+CACHE_FORMAT = "archtools.impl-verdict/1"
+"""The ``format`` of a cached verdict."""
+CACHE_MAX_BYTES = 1 << 16
+"""Largest cached verdict read (a verdict is about 1 KiB)."""
 
 
 def feature_set(features: frozenset[str]) -> str:
-    """``avx512``, ``avx2`` or ``generic``: the vector features :data:`MEASURED` tells apart.
+    """``avx512``, ``avx2`` or ``generic``: the vector features the native builds tell apart.
 
     Example:
         >>> feature_set(frozenset({"avx2", "avx512f"})), feature_set(frozenset({"sse2"}))
@@ -124,83 +70,69 @@ def feature_set(features: frozenset[str]) -> str:
     return "avx2" if "avx2" in features else "generic"
 
 
-def _side(size: tuple[int, int] | int) -> float:
-    """The side of the square input with as many pixels as ``size`` (height, width)."""
-    if isinstance(size, int):
-        return float(size)
-    return math.sqrt(size[0] * size[1])
-
-
-def _px(side: float) -> str:
-    return f"{side:g}x{side:g}" if side == int(side) else f"{side:.0f}x{side:.0f} (pixels)"
-
-
 @dataclass(frozen=True)
-class Verdict:
-    """What :data:`MEASURED` says of one case: fused or not, with the measurement that decided.
+class Probe:
+    """Timed search steps of both implementations at one run's shape (seconds each).
 
     Attributes:
-        fused: whether fused was measured faster for the case.
-        basis: the deciding measurement (a faster one, or the slower one), or None when no
-            measurement covers the case.
-        why: one line saying so.
+        naive_s: the timed steps of the naive implementation (empty where it failed).
+        fused_s: the timed steps of the fused one (empty where it failed).
+        source: ``probe`` (a search timed them at its start) or ``bench``
+            (``archtools bench search --part impl``).
+        cached: whether this run read them from the cache instead of timing them.
+        cache_file: the cached verdict's file (None where it could not be written).
+        probe_s: wall seconds this run spent timing (0 when read from the cache).
+        warmup: untimed steps of each implementation before the timed ones.
+        errors: an implementation's failure (``{"fused": "RuntimeError: ..."}``).
     """
 
-    fused: bool
-    basis: Measurement | None
-    why: str
+    naive_s: tuple[float, ...]
+    fused_s: tuple[float, ...]
+    source: str = "probe"
+    cached: bool = False
+    cache_file: str | None = None
+    probe_s: float = 0.0
+    warmup: int = PROBE_WARMUP
+    errors: dict[str, str] = field(default_factory=dict)
 
+    def step_s(self, impl: str) -> float | None:
+        """The median timed step of ``impl`` (None where it has none)."""
+        steps = self.naive_s if impl == "naive" else self.fused_s
+        return statistics.median(steps) if steps else None
 
-def measured_verdict(
-    cpu: str, native: bool, size: tuple[int, int] | int | None = None, amp: str = "off"
-) -> Verdict:
-    """Whether the fused path was measured faster than naive for one case.
+    @property
+    def faster(self) -> str:
+        """``fused`` where its median step is shorter than naive's, else ``naive``."""
+        naive, fused = self.step_s("naive"), self.step_s("fused")
+        if fused is None:
+            return "naive"
+        return "fused" if naive is None or fused < naive else "naive"
 
-    The measurements taken on ``cpu`` (``avx512``, ``avx2``), with or without the native
-    kernels, under ``amp``, decide. For an input ``size`` (height, width, or a side; compared
-    by pixel count): fused when every measurement at the nearest measured size at or above
-    it was faster, and none at that size or smaller was slower or equal. Speedups fall with
-    the input size on the CPUs measured (1.6x at 64x64, 0.9x at 128x128 on an AVX2 EPYC), so
-    a size above a slower one, or larger than every measurement, is naive. Without a size:
-    fused only when every measurement was faster.
+    @property
+    def speedup(self) -> float | None:
+        """Naive's median step over fused's (above 1: fused faster); None without both."""
+        naive, fused = self.step_s("naive"), self.step_s("fused")
+        return naive / fused if naive and fused else None
 
-    Example:
-        >>> measured_verdict("avx2", True, (64, 64)).fused
-        True
-        >>> v = measured_verdict("avx2", True, (128, 128))
-        >>> v.fused, v.basis.speedup < 1
-        (False, True)
-        >>> measured_verdict("avx512", True, (512, 512)).why
-        'fused not measured at 512x512 or larger (measured up to 128x128)'
-    """
-    rows = [m for m in MEASURED if m.cpu == cpu and m.native == native and m.amp == amp]
-    if not rows:
-        return Verdict(False, None, "fused not measured")
-    if size is None:
-        m = min(rows, key=lambda m: m.speedup)
-        return Verdict(m.speedup > 1.0, m, f"fused measured {m.figure} at {_px(m.size)}")
-    side = _side(size)
-    slower = [m for m in rows if m.size <= side and m.speedup <= 1.0]
-    if slower:
-        m = max(slower, key=lambda m: (m.size, -m.speedup))
-        return Verdict(False, m, f"fused measured {m.figure} at {_px(m.size)}")
-    above = [m for m in rows if m.size >= side]
-    if not above:
-        top = max(m.size for m in rows)
-        return Verdict(False, None, f"fused not measured at {_px(side)} or larger "
-                                    f"(measured up to {_px(top)})")  # fmt: skip
-    nearest = min(m.size for m in above)
-    m = min((m for m in above if m.size == nearest), key=lambda m: m.speedup)
-    return Verdict(m.speedup > 1.0, m, f"fused measured {m.figure} at {_px(m.size)}")
+    def as_dict(self) -> dict[str, Any]:
+        """The figures as a JSON-ready dict (``run.json``'s ``impl.probe``)."""
+        d = asdict(self)
+        d["naive_s"], d["fused_s"] = list(self.naive_s), list(self.fused_s)
+        d["speedup"] = None if self.speedup is None else round(self.speedup, 4)
+        return d
 
-
-def measured_faster(
-    cpu: str, native: bool, size: tuple[int, int] | int | None = None, amp: str = "off"
-) -> Measurement | None:
-    """The measurement that makes fused the choice for the case, or None
-    (:func:`measured_verdict`)."""
-    v = measured_verdict(cpu, native, size, amp)
-    return v.basis if v.fused else None
+    def line(self) -> str:
+        """One line: both median steps and where they come from."""
+        parts = []
+        for impl in ("naive", "fused"):
+            t = self.step_s(impl)
+            parts.append(f"{impl} {t:.3g} s/step" if t is not None else f"{impl} failed")
+        steps = f"{max(len(self.naive_s), len(self.fused_s))} timed steps each"
+        if self.cached:
+            origin = f"cached ({self.source}, {steps})"
+        else:
+            origin = f"timed now ({steps} after {self.warmup} warm-up, {self.probe_s:.1f} s)"
+        return f"{', '.join(parts)} at this run's shape, {origin}"
 
 
 @dataclass(frozen=True)
@@ -212,9 +144,10 @@ class ImplChoice:
         native: whether the fused layers may run the native CPU kernels.
         isa: the native build's instruction set (``avx512``, ``avx2``, ``generic``), or None
             without native kernels.
-        reason: one line: the rule or request that decided, with its measurement.
+        reason: one line: the measurement or request that decided.
         requested: the ``impl`` setting (``auto``, ``naive`` or ``fused``).
         device: the device type it was chosen for.
+        probe: the timed steps ``auto`` decided by (:meth:`Probe.as_dict`), or None.
     """
 
     impl: str
@@ -223,6 +156,7 @@ class ImplChoice:
     reason: str
     requested: str
     device: str
+    probe: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The fields as a JSON-ready dict (for ``run.json``)."""
@@ -248,47 +182,49 @@ def _native_available() -> bool:
     return kernels.available()
 
 
+def native_can_run(device: torch.device | str, dtype: torch.dtype = torch.float32) -> str:
+    """'' where the fused layers would run the native kernels, else why not.
+
+    Compiles (or loads) the kernels when needed.
+    """
+    kind = torch.device(device).type
+    if kind != "cpu":
+        return f"native kernels are CPU code (device {kind})"
+    if dtype != torch.float32:
+        return f"native kernels take float32 (dtype {dtype})"
+    if not _native_available():
+        return "native kernels not available (disabled or no compiler)"
+    return ""
+
+
 def choose_impl(
     device: torch.device | str,
     dtype: torch.dtype = torch.float32,
     requested: str = "auto",
-    activations: str = MEASURED_ACTIVATIONS,
+    activations: str = "lean",
     cpu_features: frozenset[str] | None = None,
     native_available: bool | None = None,
-    size: tuple[int, int] | None = None,
-    amp: str = "off",
+    probe: Probe | None = None,
 ) -> ImplChoice:
     """Decide the supernet implementation (naive, fused, or fused with native kernels).
 
-    The rule of ``auto``, from :data:`MEASURED` (:func:`measured_verdict`): on a GPU (any
-    device but the CPU), naive; on the CPU, fused where the fused path was measured faster
-    than naive for this CPU's feature set (with the native kernels where they can run:
-    float32 and a C compiler; without them otherwise), under the run's autocast (``amp``),
-    at the run's input ``size``, as :func:`measured_verdict` reads the table. Naive
-    everywhere else: any other dtype than float32, another ``activations`` mode than
-    ``lean`` (the mode measured), CPUs with neither AVX2 nor AVX-512, and sizes or autocast
-    modes not measured. The figures, all at batch 8 unless the row says otherwise, are in
-    the table and the reports it names; on the AMD EPYC with AVX2 this round measured, the
-    whole search step was faster fused at 64x64 and 96x96 and not at 112x112 and above, so
-    ``auto`` picks naive from 112x112 in float32 (and fused under bf16 up to 128x128, where
-    naive is 5-9x slower).
-
-    ``naive`` and ``fused`` (alias ``fast``) are taken as requested; a fused choice still
-    runs native kernels only where they can.
+    ``naive`` and ``fused`` (alias ``fast``) are taken as requested; a fused choice runs the
+    native kernels where they can (the CPU, float32, a C compiler). ``auto``: on the CPU, in
+    float32, the faster of the two in ``probe`` (steps timed at the run's own shape:
+    :mod:`archtools.search.implprobe`); naive where nothing was measured (no ``probe``), on a
+    GPU (the fused path's native kernels are CPU code, and it was never measured faster
+    there) and for other parameter dtypes.
 
     Args:
         device: the device the supernet runs on.
         dtype: its parameters' dtype (the native kernels take float32 only).
         requested: ``auto``, ``naive``, ``fused`` (or ``fast``).
-        activations: the fused layers' ``activations`` mode.
+        activations: the fused layers' ``activations`` mode (recorded in the reason).
         cpu_features: the CPU's feature flags (default: this CPU's, ``/proc/cpuinfo``).
         native_available: whether the native kernels can run here (default: they are
             compiled and loaded, :func:`archtools.nn.fused.kernels.available`; asked only
             when needed).
-        size: the run's input (height, width); None: unknown, and fused only where it was
-            measured faster at every size.
-        amp: the run's autocast, ``off``, ``bf16`` or ``fp16`` (the parameters stay float32
-            under autocast: ``dtype`` is theirs).
+        probe: the timed steps of both implementations at the run's shape.
 
     Returns:
         The :class:`ImplChoice`.
@@ -310,21 +246,152 @@ def choose_impl(
         why_not = "" if native else "native kernels not available (disabled or no compiler)"
     isa = build.resolve_isa(build.isa_setting(), feats) if native else None
 
-    def made(impl: str, reason: str) -> ImplChoice:
+    def made(impl: str, reason: str, figures: dict[str, Any] | None = None) -> ImplChoice:
         on = native and impl == "fused"
-        return ImplChoice(impl, on, isa if on else None, reason, req, kind)
+        return ImplChoice(impl, on, isa if on else None, reason, req, kind, figures)
 
     if req == "naive":
         return made("naive", "requested")
     if req == "fused":
         return made("fused", "requested" + (f"; {why_not}" if why_not else ""))
     if kind != "cpu":
-        return made("naive", f"auto: on {kind} the fused path has never been measured faster")
+        return made("naive", f"auto: on {kind} naive (the fused path is not measured there)")
     if dtype != torch.float32:
-        return made("naive", f"auto: the fused path was measured in float32 only, not {dtype}")
-    if activations != MEASURED_ACTIVATIONS:
-        return made("naive", f"auto: fused measured with activations={MEASURED_ACTIVATIONS} only")
-    cpu = isa if native and isa is not None else feature_set(feats)
-    verdict = measured_verdict(cpu, native, size, amp)
-    where = f"CPU {cpu}, {'native kernels' if native else 'no native kernels'}, amp {amp}"
-    return made("fused" if verdict.fused else "naive", f"auto: {verdict.why} ({where})")
+        return made("naive", f"auto: naive for {dtype} parameters (the fused path is measured "
+                             "in float32)")  # fmt: skip
+    if probe is None:
+        return made("naive", "auto: nothing measured, naive (a search times both at its start)")
+    kernels = "fused with native kernels" if native else "fused without native kernels"
+    errs = "".join(f"; {k} failed: {v}" for k, v in probe.errors.items())
+    why = f"auto: {probe.line()} ({kernels}, activations {activations}){errs}"
+    return made(probe.faster, why, probe.as_dict())
+
+
+# -- the cache of verdicts ---------------------------------------------------------------------
+def cache_dir() -> Path:
+    """Where verdicts are kept: ``$ARCHTOOLS_CACHE_DIR/impl`` (default ``~/.cache/archtools``).
+
+    The same base directory as the native kernels' builds
+    (:func:`archtools.nn.fused.kernels.build.cache_dir`).
+    """
+    return build.cache_dir().parent / "impl"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def machine_fingerprint(threads: int | None = None) -> dict[str, Any]:
+    """What a verdict holds for: CPU model and features, threads, torch, the native build.
+
+    Args:
+        threads: the torch threads of the timed steps (default: ``torch.get_num_threads()``).
+
+    Example:
+        >>> sorted(machine_fingerprint(2))
+        ['cpu', 'features', 'native', 'threads', 'torch']
+    """
+    from archtools.nn.fused.kernels import _lib
+
+    if _lib.disabled():
+        native = "off (ARCHTOOLS_NATIVE=0)"
+    elif _native_available() and _lib.loaded_build() is not None:
+        loaded = _lib.loaded_build()
+        assert loaded is not None
+        native = loaded.path.name
+    else:
+        native = "unavailable"
+    flags = build.cpu_flags_line()
+    return {
+        "cpu": _cpu_model(),
+        "features": hashlib.sha256(flags.encode()).hexdigest()[:16],
+        "threads": int(torch.get_num_threads() if threads is None else threads),
+        "torch": torch.__version__,
+        "native": native,
+    }
+
+
+def cache_key(fingerprint: dict[str, Any], shape: dict[str, Any]) -> str:
+    """The file stem of a verdict: a hash of the fingerprint and the run's shape.
+
+    Example:
+        >>> len(cache_key({"cpu": "x"}, {"height": 64}))
+        24
+    """
+    text = json.dumps({"machine": fingerprint, "shape": shape}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def cache_path(fingerprint: dict[str, Any], shape: dict[str, Any]) -> Path:
+    """The file of the verdict for ``fingerprint`` and ``shape``."""
+    return cache_dir() / f"{cache_key(fingerprint, shape)}.json"
+
+
+def _seconds(value: Any) -> tuple[float, ...]:
+    if not isinstance(value, list) or not all(
+        isinstance(x, int | float) and not isinstance(x, bool) and 0 < x < 1e6 for x in value
+    ):
+        raise ValueError("expected a list of positive seconds")
+    return tuple(float(x) for x in value)
+
+
+def read_cached(fingerprint: dict[str, Any], shape: dict[str, Any]) -> Probe | None:
+    """The cached verdict for ``fingerprint`` and ``shape``, or None (none, or unreadable).
+
+    A file that is not a verdict of this fingerprint and shape (damaged, edited, another
+    format) counts as none: the run times the steps again and replaces it.
+    """
+    path = cache_path(fingerprint, shape)
+    if not path.is_file():
+        return None
+    try:
+        doc = loads_json(read_text_file(path, "cached verdict", CACHE_MAX_BYTES), str(path))
+        if not isinstance(doc, dict) or doc.get("format") != CACHE_FORMAT:
+            return None
+        if doc.get("machine") != fingerprint or doc.get("shape") != shape:
+            return None
+        naive, fused = _seconds(doc["naive_s"]), _seconds(doc["fused_s"])
+        errors = doc.get("errors") or {}
+        if not isinstance(errors, dict) or not (naive or fused):
+            return None
+        source = str(doc.get("source", "probe"))
+        warmup = int(doc.get("warmup", PROBE_WARMUP))
+    except (ArchtoolsError, KeyError, TypeError, ValueError):
+        return None
+    return Probe(naive, fused, source, True, str(path), 0.0, warmup,
+                 {str(k): str(v) for k, v in errors.items()})  # fmt: skip
+
+
+def write_cached(fingerprint: dict[str, Any], shape: dict[str, Any], probe: Probe) -> Path | None:
+    """Keep ``probe``'s figures as the verdict for ``fingerprint`` and ``shape`` (atomic).
+
+    Returns:
+        The file, or None where the cache directory cannot be written (the run goes on).
+    """
+    path = cache_path(fingerprint, shape)
+    doc = {
+        "format": CACHE_FORMAT,
+        "machine": fingerprint,
+        "shape": shape,
+        "naive_s": list(probe.naive_s),
+        "fused_s": list(probe.fused_s),
+        "faster": probe.faster,
+        "source": probe.source,
+        "warmup": probe.warmup,
+        "errors": probe.errors,
+    }
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
+    except (OSError, ArchtoolsError):
+        return None
+    return path
+

@@ -88,10 +88,10 @@ class Supernet(nn.Module):
         fusions: fusion names held (default all four; not with a SearchSpace).
         alpha_init: initial value of every architecture parameter.
         impl: an :class:`~archtools.nn.backend.ImplChoice` (what the training loop passes,
-            from :func:`~archtools.nn.backend.choose_impl`), or ``auto`` (default: chosen
-            here for ``device``, for an input size not known: fused only where it was
-            measured faster at every size), ``naive`` (every candidate run on its own) or ``fused``
-            (alias ``fast``: :mod:`archtools.nn.fused`, the same function fused).
+            from :func:`~archtools.nn.backend.choose_impl`), or ``auto`` (default: naive,
+            as nothing is measured here; a search times both at its start:
+            :mod:`archtools.search.implprobe`), ``naive`` (every candidate run on its own)
+            or ``fused`` (alias ``fast``: :mod:`archtools.nn.fused`, the same function fused).
         activations: what the fused layers keep for the backward pass (``lean``, the
             default, ``all``, ``auto`` or ``none``: :mod:`archtools.nn.fused.layer`).
         device: the device an ``impl`` string is chosen for (default CPU); the supernet is

@@ -219,8 +219,8 @@ class SearchConfig(RunConfig):
     sync_check_every: int = Field(25, ge=1, description="DDP: compare alphas across ranks")
     impl: Literal["auto", "naive", "fused"] = Field(
         "auto",
-        description="supernet implementation: auto (archtools.nn.backend.choose_impl: fused "
-        "only where measured faster, for this CPU, input size and amp), naive, or fused "
+        description="supernet implementation: auto (the faster of the two, timed at the run's "
+        "start at its shape, or cached: archtools.search.implprobe), naive, or fused "
         "(alias fast)",
     )
     memory_limit_gb: float | None = Field(

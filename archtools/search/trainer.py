@@ -34,9 +34,10 @@ the weights after the last architecture update, at full precision; read by ``arc
 discretize RUN``, :mod:`archtools.analysis.final`) and ``run.json`` (a summary: status, steps,
 timing, budget, final FLOPs, world size, ``objective`` and ``discretization``:
 :func:`archtools.search.discretize.run_fields`, and ``impl``: the implementation
-:func:`archtools.nn.backend.choose_impl` chose for the device and AMP dtype, with its
-reason). Set-up, AMP, the non-finite stop, checkpoints, resume and SIGTERM are the shared
-loop's (:mod:`archtools.search.loop`).
+:func:`archtools.search.implprobe.decide_impl` chose, with its reason and, for ``auto``,
+the timed steps of both implementations and whether they came from the cache). Set-up, AMP,
+the non-finite stop, checkpoints, resume and SIGTERM are the shared loop's
+(:mod:`archtools.search.loop`).
 
 Example:
     >>> from archtools.search.config import build_search_config
@@ -58,13 +59,13 @@ import torch
 from torch import Tensor, nn
 
 from archtools.flops import GFLOP, arch_cost, space_costs
-from archtools.nn.backend import choose_impl
 from archtools.nn.fused.layer import FastMixedLayer
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
 from archtools.search.data import BatchOrder, batch_order, config_splits, data_summary
 from archtools.search.discretize import Discretization, run_fields, supernet_discretization
+from archtools.search.implprobe import decide_impl
 from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.memory import plan_for_run, recompute_layers
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
@@ -168,10 +169,11 @@ class Search(RunLoop):
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
-        # the parameters' dtype is float32, also under AMP (the lean path's native kernels run
-        # in float32 inside autocast); the measurements depend on the input size and autocast
-        self.impl = choose_impl(rt.device, torch.float32, cfg.impl, cfg.activations,
-                                size=(cfg.height, cfg.width), amp=rt.amp)  # fmt: skip
+        # auto: both implementations timed at this run's shape (or the cached verdict)
+        first = lambda: (self.train.batch(self.train_order.indices(1), rt.device),  # noqa: E731
+                         self.val.batch(self.val_order.indices(1), rt.device))  # fmt: skip
+        resumed = self.run_dir if self.how == "resume" else None
+        self.impl = decide_impl(cfg, rt, first, total=self.total, resumed=resumed)
         # refused here, before the first step, when the batch cannot fit the device's memory
         self.memory_plan = plan_for_run(cfg, rt.device, rt.amp, self.impl.impl)
         sn = Supernet(
