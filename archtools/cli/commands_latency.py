@@ -231,3 +231,53 @@ def table(
             "machine": t.machine, "additivity": t.extra.get("additivity", [])}  # fmt: skip
     emit(Output(data=data, tables=tables, summary=summary), fmt)
     say(f"wrote {out}")
+
+
+@latency_app.command("correlate")
+def correlate(
+    n: int = typer.Option(100, "--n", help="Architectures to sample and measure."),
+    resolution: str = typer.Option("64x64", "--resolution", "-r", help=RESOLUTION_HELP),
+    keypoints: int = typer.Option(9, "--keypoints", help="K."),
+    table: Path | None = typer.Option(
+        None, "--table", help="Latency table to test (default: build one first, same machine)."
+    ),
+    report: Path = typer.Option(
+        Path("reports/latency-cpu.md"), "--report", help="Markdown report to write (a PNG "
+        "and a JSON of the rows beside it).",
+    ),
+    clock: str = CLOCK_OPTION,
+    runs: int = typer.Option(30, "--runs", help="At most this many timed runs per network."),
+    max_seconds: float = typer.Option(1.0, "--max-seconds", help="Time limit per network."),
+    seed: int = typer.Option(0, "--seed", help="Sampling seed."),
+    progress: bool | None = typer.Option(None, "--progress/--no-progress", help="Progress bar."),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Spearman / Kendall of every FLOPs dialect, params and a latency table vs measured ms."""
+    from archtools.deploy.correlate import correlate as run_correlate
+    from archtools.deploy.correlate import write_report
+    from archtools.deploy.latency import Protocol
+    from archtools.deploy.runtime import check_backend
+    from archtools.flops.latency_table import LatencyTable
+    from archtools.space.macro import parse_resolution
+
+    check_backend("onnxruntime")
+    h, w = parse_resolution(resolution)
+    lut = None if table is None else LatencyTable.load(str(table))
+    proto = Protocol(2, 5, runs, max_seconds, clock)
+    bar, step = _progress(sys.stderr.isatty() if progress is None else progress)
+    try:
+        res, lut = run_correlate(n, h, w, keypoints, 1, lut, proto, seed,
+                                 step)  # type: ignore[arg-type]  # fmt: skip
+    finally:
+        bar.close()  # type: ignore[attr-defined]
+    written = write_report(res, lut, str(report))
+    d = res.as_dict()
+    rows = [[s["predictor"], round(s["spearman"], 4), round(s["kendall"], 4)] for s in d["stats"]]
+    summary = [
+        ("machine", d["machine_line"]),
+        ("table within +-10 %", f"{d['within_10pct']} of {d['n']}"),
+        ("wrote", ", ".join(written)),
+    ]
+    out = {k: v for k, v in d.items() if k != "rows"}
+    emit(Output(data=out, tables=[Table(["predictor", "Spearman", "Kendall"], rows)],
+                summary=summary), fmt)  # fmt: skip

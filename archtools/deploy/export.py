@@ -177,9 +177,10 @@ def _torchscript(net: Network, x: Tensor, meta: dict[str, str]) -> tuple[bytes, 
     with quiet_export(), torch.no_grad():
         traced = torch.jit.trace(net, (x,), check_trace=False)
     buf = io.BytesIO()
-    torch.jit.save(traced, buf, _extra_files={"archtools.json": json.dumps(meta)})
-    data = buf.getvalue()
-    loaded = torch.jit.load(io.BytesIO(data))
+    with quiet_export():  # torch.jit.save and load warn that they are deprecated
+        torch.jit.save(traced, buf, _extra_files={"archtools.json": json.dumps(meta)})
+        data = buf.getvalue()
+        loaded = torch.jit.load(io.BytesIO(data))
     with torch.no_grad():
         ref, got = net(x), loaded(x)
     scale = float(ref.abs().max())

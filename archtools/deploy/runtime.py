@@ -19,6 +19,7 @@ import contextlib
 import importlib.util
 import io
 import logging
+import re
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -138,7 +139,7 @@ def onnx_bytes(
 
 def first_line(exc: BaseException) -> str:
     """An exception as one short line (its class where it has no message)."""
-    text = str(exc).strip()
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip()  # no terminal colours
     line = text.splitlines()[0] if text else type(exc).__name__
     return line if len(line) <= 300 else line[:297] + "..."
 

@@ -1,0 +1,300 @@
+"""FLOPs against latency: how every FLOPs dialect, params and a latency table rank measured latency.
+
+:func:`correlate` samples architectures (half uniformly over the space, half uniformly under
+the paper's two budgets scaled to the resolution by pixel count), measures each end to end on
+ONNX Runtime (a network wired from exported parts, :mod:`archtools.deploy.compose`: exporting
+~150-block uniform samples one by one would take hours here) and reports the Spearman and
+Kendall correlations of each predictor with the measured latency, and for the table's
+prediction the share within +-10 %. :func:`write_report` writes the Markdown page, a scatter
+plot and the raw rows as JSON.
+
+Example:
+    >>> import numpy as np
+    >>> round(spearman(np.array([1, 2, 3, 4]), np.array([1, 3, 2, 4])), 3)
+    0.8
+    >>> round(kendall(np.array([1, 2, 3, 4]), np.array([1, 3, 2, 4])), 3)
+    0.667
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from archtools.deploy.compose import PartModels
+from archtools.deploy.latency import Protocol
+from archtools.deploy.runtime import ort_session, torch_threads
+from archtools.deploy.table import TABLE_PROTOCOL, build_table
+from archtools.errors import ArchtoolsError
+from archtools.flops import arch_cost
+from archtools.flops.conventions import CONVENTIONS
+from archtools.flops.latency_table import LatencyTable
+from archtools.flops.machine import machine_info, machine_line
+from archtools.io import atomic_write_bytes, atomic_write_text, ensure_dir
+from archtools.space import SearchSpace
+from archtools.space.arch import Arch
+
+PAPER_BUDGETS_GFLOPS_512 = (5.0, 10.0)
+"""The paper's budgets, GFLOPs at 512 x 512 (scaled by pixel count to other resolutions)."""
+CORRELATE_PROTOCOL = Protocol(warmup=2, min_runs=5, max_runs=30, max_seconds=1.0)
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks with ties averaged (1-based)."""
+    order = np.argsort(x, kind="mergesort")
+    r = np.empty(len(x), dtype=np.float64)
+    r[order] = np.arange(1, len(x) + 1)
+    for v in np.unique(x):
+        m = x == v
+        if m.sum() > 1:
+            r[m] = r[m].mean()
+    return r
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's rank correlation (Pearson's of the tie-averaged ranks)."""
+    return float(np.corrcoef(_ranks(np.asarray(x, float)), _ranks(np.asarray(y, float)))[0, 1])
+
+
+def kendall(x: np.ndarray, y: np.ndarray) -> float:
+    """Kendall's tau-b."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    dx = np.sign(x[:, None] - x[None, :])
+    dy = np.sign(y[:, None] - y[None, :])
+    iu = np.triu_indices(len(x), 1)
+    a, b = dx[iu], dy[iu]
+    num = float((a * b).sum())
+    den = float(np.sqrt((a != 0).sum() * (b != 0).sum()))
+    return num / den if den else float("nan")
+
+
+@dataclass
+class Correlation:
+    """Sampled architectures, their predictors and measured latency."""
+
+    height: int
+    width: int
+    keypoints: int
+    machine: dict[str, Any]
+    protocol: Protocol
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    table_seconds: float | None = None
+    load: str = ""
+
+    def predictors(self) -> list[str]:
+        """Predictor columns: every FLOPs dialect, params, the table's prediction."""
+        return [*(f"flops.{c}" for c in CONVENTIONS), "params", "table_ms"]
+
+    def stats(self) -> list[dict[str, Any]]:
+        """Per predictor: Spearman and Kendall against measured ms, over all and per kind."""
+        y = np.array([r["measured_ms"] for r in self.rows])
+        out = []
+        for p in self.predictors():
+            x = np.array([r[p] for r in self.rows], dtype=float)
+            d = {"predictor": p, "spearman": spearman(x, y), "kendall": kendall(x, y)}
+            for kind in ("uniform", "budget"):
+                m = np.array([r["kind"] == kind for r in self.rows])
+                if m.sum() > 2:
+                    d[f"spearman_{kind}"] = spearman(x[m], y[m])
+            out.append(d)
+        return out
+
+    def errors(self) -> np.ndarray:
+        """(table - measured) / measured per architecture."""
+        return np.array([(r["table_ms"] - r["measured_ms"]) / r["measured_ms"] for r in self.rows])
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON."""
+        e = self.errors()
+        return {
+            "input": {"height": self.height, "width": self.width}, "keypoints": self.keypoints,
+            "machine": self.machine, "machine_line": machine_line(self.machine),
+            "protocol": self.protocol.as_dict(), "load": self.load,
+            "within_10pct": int((np.abs(e) <= 0.1).sum()), "n": len(self.rows),
+            "error_quantiles": {q: float(np.quantile(e, q / 100)) for q in (5, 25, 50, 75, 95)},
+            "stats": self.stats(), "rows": self.rows,
+        }  # fmt: skip
+
+
+def sample_archs(
+    n: int, height: int, width: int, keypoints: int, seed: int
+) -> list[tuple[str, Arch]]:
+    """``n`` architectures: a quarter under each scaled paper budget, the rest uniform."""
+    from archtools.budget import sample_under_budget
+
+    rng = np.random.default_rng(seed)
+    per_budget = n // 4
+    out = [("uniform", a) for a in SearchSpace.full().sample(n - 2 * per_budget, rng)]
+    scale = height * width / (512 * 512)
+    for b in PAPER_BUDGETS_GFLOPS_512:
+        masks, fus = sample_under_budget(
+            None, b * 1e9 * scale, per_budget, height, width, rng, keypoints=keypoints
+        )
+        out += [("budget", Arch(tuple(int(v) for v in row), int(f)))
+                for row, f in zip(masks, fus, strict=True)]  # fmt: skip
+    return out
+
+
+def correlate(
+    n: int,
+    height: int,
+    width: int,
+    keypoints: int,
+    threads: int = 1,
+    table: LatencyTable | None = None,
+    protocol: Protocol = CORRELATE_PROTOCOL,
+    seed: int = 0,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> tuple[Correlation, LatencyTable]:
+    """Sample ``n`` architectures, measure them on ONNX Runtime, correlate the predictors.
+
+    A table is built at the resolution first (with the same protocol clock) unless given.
+    """
+    if n < 4:
+        raise ArchtoolsError(f"need at least 4 architectures, got {n}", where="--n")
+    pm = PartModels(height, width, keypoints, seed)
+    if table is None:
+        table = build_table(height, width, keypoints, "onnxruntime", threads,
+                            replace(TABLE_PROTOCOL, clock=protocol.clock), models=pm,
+                            progress=progress)  # fmt: skip
+    table.check_resolution(height, width, keypoints)
+    here = machine_info("onnxruntime", threads)
+    table.check_machine(here)
+    res = Correlation(height, width, keypoints, here, protocol,
+                      table_seconds=table.extra.get("seconds"), load=_load())  # fmt: skip
+    archs = sample_archs(n, height, width, keypoints, seed)
+    x = np.random.default_rng(seed).standard_normal((1, 3, height, width)).astype(np.float32)
+    with torch_threads(threads):
+        for i, (kind, a) in enumerate(archs):
+            sess = ort_session(pm.network(a).SerializeToString(), threads)
+            t = protocol.time(lambda s=sess: s.run(None, {"image": x}))
+            row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
+                                   "measured_ms": t.median_ms, "p90_ms": t.p90_ms}  # fmt: skip
+            for c in CONVENTIONS:
+                row[f"flops.{c}"] = arch_cost(a, height, width, keypoints, c).total_flops
+            row["params"] = arch_cost(a, height, width, keypoints).total_params
+            row["table_ms"] = table.predict_ms(a)
+            res.rows.append(row)
+            if progress is not None:
+                progress(i + 1, len(archs), kind)
+    res.load = f"{res.load} -> {_load()}"
+    return res, table
+
+
+def _load() -> str:
+    try:
+        return "load average " + " ".join(f"{v:.1f}" for v in os.getloadavg())
+    except OSError:
+        return "load average unknown"
+
+
+def scatter_png(res: Correlation) -> bytes:
+    """Measured ms against the table's prediction and against fvcore GFLOPs."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    y = np.array([r["measured_ms"] for r in res.rows])
+    kinds = np.array([r["kind"] for r in res.rows])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    for ax, key, label in ((axes[0], "table_ms", "latency table prediction (ms)"),
+                           (axes[1], "flops.fvcore", "FLOPs (fvcore, GFLOPs)")):  # fmt: skip
+        x = np.array([r[key] for r in res.rows], dtype=float)
+        x = x / 1e9 if key.startswith("flops") else x
+        for kind, mk in (("uniform", "o"), ("budget", "^")):
+            m = kinds == kind
+            ax.scatter(x[m], y[m], s=14, marker=mk, label=kind, alpha=0.7)
+        if key == "table_ms":
+            lim = [0, max(x.max(), y.max()) * 1.05]
+            ax.plot(lim, lim, "k-", lw=0.8, label="y = x")
+            ax.plot(lim, [v * 1.1 for v in lim], "k:", lw=0.6, label="+-10 %")
+            ax.plot(lim, [v * 0.9 for v in lim], "k:", lw=0.6)
+        ax.set_xlabel(label)
+        ax.set_ylabel(f"measured ({res.protocol.clock} clock, median, ms)")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{res.height}x{res.width}, onnxruntime, 1 thread: {machine_line(res.machine)}",
+                 fontsize=8)  # fmt: skip
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str:
+    """The report page."""
+    d = res.as_dict()
+    e = res.errors()
+    kinds = np.array([r["kind"] for r in res.rows])
+    lines = [
+        "# Latency on this CPU: FLOPs dialects, params and a latency table against measured ms",
+        "",
+        "Generated by `archtools latency correlate` (archtools.deploy.correlate).",
+        "",
+        f"- machine: {machine_line(res.machine)}",
+        f"- while measuring: {res.load} (2 cores shared with other jobs: a loaded machine)",
+        f"- resolution {res.height}x{res.width}, K = {res.keypoints}, batch 1, ONNX Runtime, "
+        f"1 intra-op thread; {res.protocol.clock} clock; per architecture "
+        f"{res.protocol.warmup} warm-up runs then {res.protocol.min_runs}-"
+        f"{res.protocol.max_runs} runs within {res.protocol.max_seconds} s, median",
+        f"- architectures: {d['n']} ({sum(r['kind'] == 'uniform' for r in res.rows)} uniform "
+        f"over the space, the rest uniform under the paper's 5 and 10 GFLOPs budgets scaled by "
+        "pixel count)",
+        f"- latency table: {len(table.entries)} entries, built in "
+        f"{table.extra.get('seconds', '?')} s on the same machine",
+        "",
+        "## Rank correlation with measured latency",
+        "",
+        "| predictor | Spearman | Kendall | Spearman (uniform) | Spearman (budget) |",
+        "|---|---|---|---|---|",
+    ]
+    for s in res.stats():
+        lines.append(
+            f"| {s['predictor']} | {s['spearman']:.3f} | {s['kendall']:.3f} | "
+            f"{s.get('spearman_uniform', float('nan')):.3f} | "
+            f"{s.get('spearman_budget', float('nan')):.3f} |"
+        )
+    q = d["error_quantiles"]
+    lines += [
+        "",
+        "## The table's prediction",
+        "",
+        f"- within +-10 %: **{d['within_10pct']} of {d['n']}** (goal: 90 of 100)",
+        f"- error (predicted - measured) / measured: 5 % {q[5]:+.1%}, 25 % {q[25]:+.1%}, "
+        f"median {q[50]:+.1%}, 75 % {q[75]:+.1%}, 95 % {q[95]:+.1%}",
+        f"- median error of the uniform samples {np.median(e[kinds == 'uniform']):+.1%}, of the "
+        f"budgeted ones {np.median(e[kinds == 'budget']):+.1%}",
+        "",
+        f"![measured against predicted]({png_name})",
+        "",
+    ]
+    adds = table.extra.get("additivity", [])
+    if adds:
+        lines += ["## Are candidates in one layer additive?", "",
+                  "| layer | candidates | measured together (ms) | table sum (ms) | error |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for a in adds:
+            err = "n/a" if a["error"] is None else f"{a['error']:+.1%}"
+            lines.append(f"| {a['layer']} | {'+'.join(a['candidates'])} | {a['measured_ms']:.4f} "
+                         f"| {a['predicted_ms']:.4f} | {err} |")  # fmt: skip
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(res: Correlation, table: LatencyTable, path: str) -> list[str]:
+    """Write ``path`` (Markdown), the scatter PNG and the rows' JSON beside it."""
+    base, _ = os.path.splitext(path)
+    ensure_dir(os.path.dirname(path) or ".")
+    png, js = base + ".png", base + ".json"
+    atomic_write_bytes(png, scatter_png(res))
+    atomic_write_text(js, json.dumps(res.as_dict(), indent=1) + "\n")
+    atomic_write_text(path, report_markdown(res, os.path.basename(png), table))
+    return [path, png, js]
