@@ -322,3 +322,24 @@ def test_wait_submits_only_the_unfinished_runs_and_collects(tmp_path: Path, loca
     assert _rows(d).equals(_rows(local))
     assert read_record(run_dir(d, redo) / JOB_NAME)["state"] == "done"
     assert [s.state for s in study_status(cfg, d)] == ["done"] * len(cfg.plan())
+
+
+# -- several GPUs per run: one task per GPU, each a DDP rank ------------------------------------
+@pytest.mark.slow
+def test_a_run_asking_for_two_gpus_runs_one_ddp_rank_per_task(tmp_path: Path) -> None:
+    # on the CPU here (gloo): the same tasks and variables as two GPUs of a node get
+    search = {**TINY["search"], "impl": "naive"}
+    cfg = load_study_config(
+        _write(tmp_path, gates=["softmax"], seeds=[0], search=search,
+               common={**TINY["common"], "device": "cpu"})
+    )  # fmt: skip
+    cluster = ClusterSettings.model_validate({"gpus_per_run": 2, "cpus_per_run": 2})
+    launched = launch_study(cfg, tmp_path, SlurmLauncher(cluster, executor="local"), wait=True)
+    (run,) = cfg.plan()
+    d = run_dir(tmp_path, run)
+    assert launched.rows is not None and [r["run"] for r in launched.rows] == [run.run_id]
+    for stage in ("search", "train"):
+        assert json.loads((d / stage / "run.json").read_text())["world_size"] == 2
+    # rank 0 alone wrote the logs: one row per step
+    assert _steps(d / "search" / "scalars.csv") == list(range(1, SEARCH_STEPS + 1))
+    assert [s.state for s in study_status(cfg, tmp_path)] == ["done"]
