@@ -374,6 +374,62 @@ def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -
     raise ValueError(f"unknown tool {tool!r}")
 
 
+_TOOL_IMPORTS: dict[str, str] = {
+    "fvcore": "fvcore.nn",
+    "torch": "torch.utils.flop_counter",
+    "torch-train": "torch.utils.flop_counter",
+    "thop": "thop",
+    "ptflops-pytorch": "ptflops",
+    "ptflops-pytorch-nofunc": "ptflops",
+    "ptflops-aten": "ptflops",
+    "deepspeed": "deepspeed.profiling.flops_profiler",
+    "deepspeed-macs": "deepspeed.profiling.flops_profiler",
+    "torchinfo": "torchinfo",
+}
+
+
+def _try_import(name: str) -> str | None:
+    """None when ``name`` imports, else why not (one line)."""
+    import importlib
+
+    try:
+        with _silenced():
+            importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        top = name.split(".")[0]
+        return "not installed" if exc.name == top else f"import fails: {exc}"
+    except Exception as exc:  # a broken install raises anything at import
+        return f"import fails: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    return None
+
+
+def tool_status(tool: str) -> tuple[bool, str]:
+    """Whether the counter :func:`tool_count` runs for ``tool`` imports here, and what was found.
+
+    calflops' package ``__init__`` imports transformers; its counter module is loaded without
+    it (as :func:`tool_count` does), and the answer says so.
+
+    Example:
+        >>> tool_status("torch")
+        (True, 'imports here')
+    """
+    if tool == "calflops":
+        why = _try_import("calflops")
+        if why is None:
+            return True, "imports here"
+        try:
+            with _silenced():
+                _import_calflops()
+        except Exception as exc:
+            return False, f"{why}; its counter module too: {type(exc).__name__}"
+        why = why.removeprefix("import fails: ")
+        return True, f"`import calflops` fails ({why}); calflops.flops_counter loads (used here)"
+    if tool not in _TOOL_IMPORTS:
+        raise ValueError(f"unknown tool {tool!r}")
+    why = _try_import(_TOOL_IMPORTS[tool])
+    return (True, "imports here") if why is None else (False, why)
+
+
 TOOL_OF: dict[str, str] = {
     "fvcore": "fvcore",
     "torch": "torch",

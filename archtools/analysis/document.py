@@ -3,9 +3,9 @@
 A :class:`Document` is a title and a list of blocks (headings, paragraphs, key-value lists,
 tables, images, preformatted text, notes). :func:`render_html` escapes every string
 (``html.escape``) and embeds each image as a base64 ``data:`` URI, with inline CSS only, so
-the page needs no network and no other file. :func:`render_markdown` escapes the characters
-Markdown would take as HTML or table syntax and returns the images separately, to be written as
-files beside the Markdown.
+the page needs no network and no other file. :func:`render_markdown` backslash-escapes the
+characters Markdown would take as HTML, an entity or table syntax (no ``&gt;``) and returns
+the images separately, to be written as files beside the Markdown.
 
 Example:
     >>> doc = Document("<b>t</b>", [Heading("h"), Para("a < b"), Table(["x"], [["<i>"]])])
@@ -13,13 +13,14 @@ Example:
     (False, True)
     >>> md, images = render_markdown(doc)
     >>> md.splitlines()[0], images
-    ('# &lt;b&gt;t&lt;/b&gt;', {})
+    ('# \\\\<b>t\\\\</b>', {})
 """
 
 from __future__ import annotations
 
 import base64
 import html
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -168,9 +169,22 @@ def render_html(doc: Document) -> str:
     )
 
 
+_ENTITY = re.compile(r"&(?=#?\w+;)")
+
+
 def _m(text: Any) -> str:
-    """Markdown-safe text: no raw HTML, no stray table pipes."""
-    return html.escape(str(text), quote=False).replace("|", "\\|").replace("\n", " ")
+    """Markdown-safe text: no raw HTML, no entity, no stray table pipes, no quote at the start.
+
+    Backslash escapes (CommonMark), so the raw file still reads as written: ``a -> b`` stays
+    ``a -> b`` (``&gt;`` would be what a reader of the raw Markdown sees), ``<b>`` is ``\\<b>``.
+
+    Example:
+        >>> print(_m("-> x < y & z | w"), _m("> q"), _m("&amp;"))
+        -> x \\< y & z \\| w \\> q \\&amp;
+    """
+    s = str(text).replace("\\", "\\\\").replace("<", "\\<").replace("|", "\\|")
+    s = _ENTITY.sub(r"\\&", s).replace("\n", " ")
+    return "\\" + s if s.startswith(">") else s
 
 
 def render_markdown(doc: Document, image_dir: str = "img") -> tuple[str, dict[str, bytes]]:

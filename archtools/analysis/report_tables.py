@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from archtools.analysis.diff import spec_cost
+from archtools.analysis.document import cell
 from archtools.flops import GFLOP
 from archtools.space.macro import NUM_LAYERS
 from archtools.spec import ArchSpec, parse_spec
@@ -43,8 +44,9 @@ def trace_data(trace: Trace, metrics: Metrics) -> dict[str, Any]:
 
 
 def trace_summary(trace: Trace, metrics: Metrics) -> Summary:
-    """The scalar metrics of a trace, then one line per damaged part of its files."""
-    lines = [(k, str(v)) for k, v in metrics.summary.items() if not isinstance(v, list | dict)]
+    """The scalar metrics of a trace (floats to 4 significant digits, as the tables' cells),
+    then one line per damaged part of its files."""
+    lines = [(k, cell(v)) for k, v in metrics.summary.items() if not isinstance(v, list | dict)]
     return lines + [(f"damage {k}", d.message()) for k, d in enumerate(trace.damage, 1)]
 
 

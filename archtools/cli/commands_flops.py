@@ -52,7 +52,9 @@ def flops(
     verify: bool = typer.Option(
         False,
         "--verify",
-        help="Also build the network, trace it with fvcore and exit 1 on any mismatch.",
+        help="Also build the network and count it with the convention's own tool (fvcore for "
+        "fvcore, thop for thop, ...; fvcore's convention where that tool is not installed); "
+        "exit 1 on any mismatch.",
     ),
     step: int | None = ARCH_STEP_OPTION,
     threshold: float | None = ARCH_THRESHOLD_OPTION,
@@ -86,23 +88,36 @@ def flops(
     )
     out = Output(data=t.data, tables=[Table(t.columns, t.rows)], summary=t.summary)
     if verify:
-        from archtools.verify import verify_arch
+        from archtools.verify import TOOL_OF, tool_status, verify_arch, verify_dialect_arch
 
-        rep = verify_arch(sp.to_arch(), h, w, sp.keypoints)
+        tool = TOOL_OF.get(conv)
+        usable, why = tool_status(tool) if tool is not None else (False, "no tool of its own")
+        if conv != "fvcore" and tool is not None and usable:
+            check = verify_dialect_arch(conv, sp.to_arch(), h, w, sp.keypoints, training)
+            checks, against = [check], f"{conv} ({tool})"
+            said = f"{conv}: analytic {check.analytic} vs {tool} {check.measured}: " + (
+                "equal" if check.ok else "MISMATCH"
+            )
+        else:
+            rep = verify_arch(sp.to_arch(), h, w, sp.keypoints)
+            checks, against, said = rep.checks, "fvcore", rep.summary()
+            if conv != "fvcore":
+                what = f"{tool} {why}" if tool else "no tool of its own (derived)"
+                out.summary.append(("note", f"{conv}: {what}; verified fvcore's convention"))
+        bad = [c for c in checks if not c.ok]
         out.data["verify"] = {
-            "ok": rep.ok,
-            "checks": len(rep.checks),
-            "mismatches": [c.__dict__ for c in rep.mismatches],
+            "ok": not bad,
+            "against": against,
+            "checks": len(checks),
+            "mismatches": [c.__dict__ for c in bad],
         }
-        out.summary.append(("verify", rep.summary()))
-        if conv != "fvcore":
-            out.summary.append(("note", "verification compares the fvcore convention"))
+        out.summary.append(("verify", said))
         emit(out, fmt)
-        if not rep.ok:
-            first = rep.mismatches[0]
+        if bad:
+            first = bad[0]
             raise ArchtoolsFailure(
-                f"{len(rep.mismatches)} mismatches against fvcore, e.g. {first.item} "
-                f"{first.quantity}: analytic {first.analytic} != fvcore {first.measured}"
+                f"{len(bad)} mismatches against {against}, e.g. {first.item} "
+                f"{first.quantity}: analytic {first.analytic} != measured {first.measured}"
             )
         return
     emit(out, fmt)
@@ -126,6 +141,16 @@ def conventions(
         emit(Output(data={"written": str(report)}, summary=[("written", str(report))]), fmt)
         return
     from archtools.flops.compare import conventions_table
+    from archtools.verify import TOOL_OF, tool_status
 
     cols, rows, data = conventions_table()
+    cols.insert(2, "here")
+    for row, d in zip(rows, data, strict=True):
+        tool = TOOL_OF.get(d["name"], "torch-train" if d["name"] == "torch-train-corrected" else "")
+        if "alias_of" in d or not tool:
+            row.insert(2, "")
+            continue
+        ok, why = tool_status(tool)
+        d["tool_imports"], d["tool_status"] = ok, why
+        row.insert(2, why if tool == TOOL_OF.get(d["name"]) else f"derived from {tool}: {why}")
     emit(Output(data=data, tables=[Table(cols, rows)]), fmt)

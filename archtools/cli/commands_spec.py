@@ -139,6 +139,11 @@ def sample(
     budget_gflops: float | None = typer.Option(
         None, "--budget-gflops", help="Draw uniformly among the architectures within this budget."
     ),
+    min_gflops: float | None = typer.Option(
+        None,
+        "--min-gflops",
+        help="With --budget-gflops: only architectures of at least this many GFLOPs (inclusive).",
+    ),
     convention: str = CONVENTION_OPTION,
 ) -> None:
     """Draw N uniformly random architectures of fpgnas-v1 as specs."""
@@ -148,13 +153,22 @@ def sample(
         raise ArchtoolsError(f"must be >= 0, got {seed}", where="--seed")
     h, w, k = _shape(resolution, preset, keypoints)
     if budget_gflops is None:
+        if min_gflops is not None:
+            raise ArchtoolsError("needs --budget-gflops (the upper end)", where="--min-gflops")
         specs = sample_specs(n, seed, h, w, k)
     else:
         from archtools.budget import sample_specs_under_budget
         from archtools.cli.commands_budget import to_flops
 
         budget = to_flops(budget_gflops, "--budget-gflops")
-        specs = sample_specs_under_budget(n, seed, h, w, k, budget, convention=convention)
+        low = None if min_gflops is None else to_flops(min_gflops, "--min-gflops")
+        if low is not None and low > budget:
+            raise ArchtoolsError(
+                f"{min_gflops} is above the budget {budget_gflops}", where="--min-gflops"
+            )
+        specs = sample_specs_under_budget(
+            n, seed, h, w, k, budget, min_flops=low, convention=convention
+        )
     if out is None:
         for s in specs:
             sys.stdout.write(json.dumps(spec_to_dict(s), ensure_ascii=False) + "\n")

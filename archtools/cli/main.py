@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+from collections.abc import Iterator
 
 import typer
 
@@ -101,17 +102,35 @@ def _pipe_broke() -> bool:
     return type(sys.stdout).__name__.lstrip("_") == "PacifyFlushWrapper"
 
 
+@contextlib.contextmanager
+def _plain_help_off_a_terminal() -> Iterator[None]:
+    """Off a terminal (a pipe, a file, a CI log) ``--help`` is click's plain text, wrapped at 80
+    columns: rich's boxed option tables cut long words there (``torch-train-corre…``).
+    ``TYPER_USE_RICH`` set in the environment decides instead."""
+    import typer.core
+
+    before = typer.core.HAS_RICH
+    if os.environ.get("TYPER_USE_RICH") is None and not sys.stdout.isatty():
+        typer.core.HAS_RICH = False
+    try:
+        yield
+    finally:
+        typer.core.HAS_RICH = before
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI (console script ``archtools`` and ``python -m archtools``).
 
     Errors end as one line (``archtools: error: ...``): bad input exits 2, a failure 1; a
     broken stdout pipe ends quietly (exit 141); warnings print as one ``warning:`` line each.
+    ``--help`` off a terminal is plain text at 80 columns.
     """
     debug = os.environ.get("ARCHTOOLS_DEBUG") == "1"
     if not debug:
         install_warnings()
     try:
-        app(args=argv, standalone_mode=True)
+        with _plain_help_off_a_terminal():
+            app(args=argv, standalone_mode=True)
     except (ArchtoolsError, ArchtoolsFailure) as exc:
         if debug:
             raise
