@@ -125,6 +125,16 @@ def _checkpoint_rows(summary: dict[str, Any]) -> list[tuple[str, str]]:
     return [("checkpoint", f"{what}: {mb} (keep_checkpoint: {ck['keep']})")]
 
 
+def _latency_rows(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    """``run.json``'s ``latency`` (a latency budget): expected, thresholded and fitted ms."""
+    lat = summary.get("latency")
+    if not isinstance(lat, dict):
+        return []
+    return [("latency (ms, table)", f"budget {lat['budget_ms']:.4g}, expected "
+             f"{lat['expected_ms']:.4g}, thresholded {lat['thresholded_ms']:.4g}, fitted "
+             f"{lat['fitted_ms']:.4g}")]  # fmt: skip
+
+
 def _note(note: str | None) -> None:
     if note and _is_main():
         typer.echo(f"note: {note}", err=True)
@@ -146,6 +156,14 @@ def search(
         "--budget-gflops",
         help="FLOPs budget in GFLOPs at the search resolution "
         "(default: 40% of the supernet there).",
+    ),
+    budget_ms: float | None = typer.Option(
+        None, "--budget-ms", help="Latency budget in ms (with --latency-table: the hinge and "
+        "the fit are on the table's latency instead of FLOPs).",
+    ),
+    latency_table: Path | None = typer.Option(
+        None, "--latency-table", help="Latency table (archtools latency table) at the search "
+        "resolution, for --budget-ms.",
     ),
     resolution: str | None = typer.Option(None, "--resolution", help="Input HxW (default 64x64)."),
     steps: int | None = typer.Option(None, "--steps", help="Search steps (default 30)."),
@@ -184,6 +202,8 @@ def search(
         "data": data_block(data, layout, objects, split, subset),
         "gate": gate,
         "budget_gflops": budget_gflops,
+        "budget_ms": budget_ms,
+        "latency_table": None if latency_table is None else str(latency_table),
         "batch_size": batch_size,
         "seed": seed,
         "impl": impl,
@@ -210,6 +230,7 @@ def search(
                     ("final spec (GFLOPs)", f"{s['final']['spec_gflops']:.6g}"),
                     ("active candidates", str(s["final"]["active_candidates"])),
                     ("wall (s)", f"{s['wall_s']:.1f}"),
+                    *_latency_rows(s),
                     *_checkpoint_rows(s),
                 ],
             ),

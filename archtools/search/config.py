@@ -180,6 +180,13 @@ class SearchConfig(RunConfig):
     )
     fusions: list[str] | None = Field(None, description="held fusions (None: all four)")
     budget_gflops: float | None = Field(None, gt=0)
+    budget_ms: float | None = Field(
+        None, gt=0, description="latency budget in ms (with latency_table: the hinge and the "
+        "fit are on the table's latency, archtools.search.latency)",
+    )
+    latency_table: str | None = Field(
+        None, description="latency table (archtools latency table) at the search resolution"
+    )
     budget_fraction: float = Field(
         0.4, gt=0, le=1, description="budget = this share of the supernet, when none is given"
     )

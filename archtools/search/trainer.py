@@ -66,6 +66,7 @@ from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
 from archtools.search.data import BatchOrder, batch_order, config_splits, data_summary
 from archtools.search.discretize import Discretization, run_fields, supernet_discretization
 from archtools.search.implprobe import decide_impl
+from archtools.search.latency import LatencyBudget
 from archtools.search.loop import Hooks, RunLoop, seed_everything
 from archtools.search.memory import plan_for_run, recompute_layers
 from archtools.search.objective import FlopsTerm, flops_penalty, heatmap_loss
@@ -201,6 +202,7 @@ class Search(RunLoop):
         self.model: nn.Module = self.wrap_ddp(self.supernet, find_unused=unused)
         costs = space_costs(cfg.height, cfg.width, cfg.keypoints, cfg.convention)
         self.flops = FlopsTerm(costs)
+        self.latency = LatencyBudget.from_config(cfg)  # a latency budget: the hinge's cost
         sn = self.supernet
         self.opt_w = torch.optim.AdamW(
             list(sn.weight_parameters()), lr=cfg.lr_weights, weight_decay=cfg.weight_decay
@@ -312,7 +314,11 @@ class Search(RunLoop):
         task = heatmap_loss(out, y, vis, cfg.task_loss)
         w = sn.candidate_weights()
         flops = self.flops(w, p)
-        hinge = flops_penalty(flops, self.budget, lam, cfg.flops_unit)
+        if self.latency is None:
+            hinge = flops_penalty(flops, self.budget, lam, cfg.flops_unit)
+        else:  # expected latency (s) against the budget (s)
+            cost = self.latency.term(w, p)
+            hinge = flops_penalty(cost, self.latency.budget_s, lam, cfg.flops_unit)
         loss = task + hinge
         self.watch(s, "architecture step", loss)
         with torch.no_grad():
@@ -470,11 +476,11 @@ class Search(RunLoop):
             "source": "archtools search",
             "run": self.run_dir.name,
             "step": self.step,
-            "budget_gflops": self.budget,
+            "budget_gflops": self.budget if self.latency is None else None,
             "seed": cfg.seed,
             "gate_config": cfg.gate,
         }
-        return supernet_discretization(
+        disc = supernet_discretization(
             self.supernet,
             height=cfg.height,
             width=cfg.width,
@@ -484,6 +490,8 @@ class Search(RunLoop):
             fit=cfg.fit,
             convention=cfg.convention,
         )
+        # a latency budget: the thresholded architecture fitted against the latency table
+        return disc if self.latency is None else self.latency.refit(disc, cfg.fit)
 
     def final_flops(self) -> float:
         """Expected GFLOPs of the current alphas (fusion at its probabilities)."""
@@ -501,6 +509,7 @@ class Search(RunLoop):
         if status != "failed":  # a failed run's alphas may hold the non-finite values
             spec = self.spec()
             fields = run_fields(spec, cfg)  # the FLOPs term and the fit to the budget
+            final_spec_fit = spec.meta.get("fit")  # with a latency budget: expected/fitted ms
             gflops = arch_cost(spec.to_arch(), cfg.height, cfg.width, cfg.keypoints, cfg.convention)
             final = {
                 "flops_expected_gflops": round(self.final_flops(), 6),
@@ -531,6 +540,7 @@ class Search(RunLoop):
             "impl": self.impl.as_dict(),
             "memory_plan": self.memory_plan,
             **fields,
+            **({} if self.latency is None or final is None else {"latency": final_spec_fit}),
         }
 
     def run(self) -> SearchResult:
