@@ -42,6 +42,8 @@ import shutil
 import signal
 import socket
 import subprocess
+import threading
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import FrameType
@@ -179,11 +181,33 @@ class StudyJob(submitit.helpers.Checkpointable):
         return DelayedSubmission(self, run)
 
 
+RESEND_S = 1.0
+"""How often a stop asked for between two loops is asked again (the next loop then stops)."""
+
+
 def _stop_the_loop(signum: int, frame: FrameType | None) -> None:
-    """USR2 (time limit near): stop as SIGTERM does, through the loop's own handler."""
+    """USR2 (time limit near): stop as SIGTERM does, through the loop's own handler.
+
+    The request is also repeated (SIGTERM to this process every :data:`RESEND_S`) so that a
+    signal arriving between the search and the training, where no loop listens, stops the
+    next loop after its first step instead of being lost.
+    """
     handler = signal.getsignal(signal.SIGTERM)
     if callable(handler):
         handler(signal.SIGTERM, frame)
+    if not _RESENDING.is_set():
+        _RESENDING.set()
+        pid = os.getpid()
+
+        def resend() -> None:
+            while True:
+                time.sleep(RESEND_S)
+                os.kill(pid, signal.SIGTERM)
+
+        threading.Thread(target=resend, name="archtools-stop", daemon=True).start()
+
+
+_RESENDING = threading.Event()
 
 
 def _submitted(job: Any, backend: str) -> dict[str, Any]:
