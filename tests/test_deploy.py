@@ -278,3 +278,30 @@ def test_cli_export_writes_checked_model(tmp_path: Path) -> None:
     data = json.loads(r.output)
     assert data["check"]["ok"] and data["metadata"]["archtools.compact_id"] in r.output
     assert read_metadata(out)["archtools.spec_name"] == "small"
+
+
+def test_eval_on_onnxruntime_equals_torch(tmp_path: Path) -> None:
+    from archtools.data.synthetic import write_descriptor
+    from archtools.spec import spec_to_dict
+
+    spec = ArchSpec.from_arch(Arch((1,) * 16, 0), name="tiny", height=64, width=64)
+    spec_path = tmp_path / "spec.json"
+    save_spec(spec, spec_path)
+    torch.manual_seed(1)
+    ckpt = tmp_path / "ckpt.pt"
+    torch.save({"state_dict": Network(spec.to_arch(), 9).state_dict(),
+                "spec": spec_to_dict(spec), "outputs": "heatmap"}, ckpt)  # fmt: skip
+    write_descriptor(tmp_path / "syn", n=3, height=64, width=64)
+    outs = {}
+    for backend in ("torch", "onnxruntime"):
+        r = runner.invoke(app, ["eval", str(spec_path), "--weights", str(ckpt), "--data",
+                                str(tmp_path / "syn"), "--records", "--format", "json",
+                                "--backend", backend, "--batch-size", "2"])  # fmt: skip
+        assert r.exit_code == 0, r.output
+        outs[backend] = json.loads(r.stdout)
+    assert outs["onnxruntime"]["settings"]["backend"] == "onnxruntime"
+    a, b = outs["torch"]["records"], outs["onnxruntime"]["records"]
+    assert len(a) == len(b) == 3
+    for ra, rb in zip(a, b, strict=True):
+        # float32 rounding moves the sub-pixel peak by ~1e-3 px (of ~40)
+        assert ra["keypoint_error_px"] == pytest.approx(rb["keypoint_error_px"], rel=1e-4)

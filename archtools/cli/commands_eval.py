@@ -83,6 +83,10 @@ def eval_cmd(
     threshold: float = typer.Option(0.1, "--threshold", help="ADD(-S) threshold x diameter."),
     batch_size: int = typer.Option(8, "--batch-size", "-b", help="Images per forward pass."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    backend: str = typer.Option(
+        "torch", "--backend", help="torch (on --device) or onnxruntime (the network exported "
+        "to ONNX and run by ONNX Runtime on the CPU; needs the deploy extra).",
+    ),
     random_init: bool = typer.Option(
         False, "--random-init", help="No checkpoint: a seeded random network (a baseline)."
     ),
@@ -97,6 +101,7 @@ def eval_cmd(
     from archtools.pose.pnp import PNP_METHODS
 
     _check_choice(layout, POSE_LAYOUTS, "--layout")
+    _check_choice(backend, ("torch", "onnxruntime"), "--backend")
     _check_choice(decode, ("argmax", "soft_argmax"), "--decode")
     _check_choice(pnp, PNP_METHODS, "--pnp")
     if outputs is not None:
@@ -127,8 +132,14 @@ def eval_cmd(
     kind = outputs or info["outputs"] or "logits"
     with tqdm(total=len(dataset), desc="eval", unit="img", file=sys.stderr,
               disable=not sys.stderr.isatty()) as bar:  # fmt: skip
+        if backend == "onnxruntime":
+            from archtools.deploy.runtime import onnx_heatmap_fn
+
+            fn = onnx_heatmap_fn(net, h, w, threads=torch.get_num_threads())
+        else:
+            fn = heatmap_fn(net, dev)
         result = evaluate(
-            heatmap_fn(net, dev), dataset, batch_size=batch_size,
+            fn, dataset, batch_size=batch_size,
             decode=decode, kind=kind, pnp_method=pnp, ransac=ransac,  # type: ignore[arg-type]
             threshold=threshold, progress=lambda done: bar.update(done - bar.n),
         )  # fmt: skip
@@ -138,7 +149,7 @@ def eval_cmd(
         "layout": layout, "split": split, "objects": objects or None, "input": [h, w],
         "keypoints": k, "outputs": kind,
         "decode": decode, "pnp": pnp, "ransac": ransac, "threshold": threshold,
-        "device": dev,
+        "device": dev, "backend": backend,
     }  # fmt: skip
     payload = result.as_dict()
     if not records:

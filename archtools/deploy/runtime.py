@@ -275,3 +275,33 @@ def time_runs(
         float(a.std(ddof=1)) if len(a) > 1 else 0.0, float(a.min()),
         (time.perf_counter_ns() - start) / 1e9,
     )  # fmt: skip
+
+
+def onnx_heatmap_fn(
+    net: nn.Module, height: int, width: int, threads: int = 1
+) -> Callable[[np.ndarray], np.ndarray]:
+    """``net`` exported to ONNX (dynamic batch) and run by ONNX Runtime, as a heatmap function.
+
+    ``images (N, 3, H, W) float32 numpy -> heatmaps (N, K, h, w) numpy``, the signature of
+    :func:`archtools.pose.model.heatmap_fn`, so evaluation runs on the deployed runtime.
+
+    Example:
+        >>> from archtools.nn import build_network
+        >>> from archtools.space import Arch
+        >>> net = build_network(Arch((1 << 18,) * 16, 0), keypoints=9).eval()
+        >>> fn = onnx_heatmap_fn(net, 32, 32)
+        >>> fn(np.zeros((3, 3, 32, 32), np.float32)).shape
+        (3, 9, 8, 8)
+    """
+    check_backend("onnxruntime")
+    x = torch.zeros(1, 3, height, width)
+    model, _, _ = onnx_bytes(net.cpu().eval(), (x,), exporter=TIMING_EXPORTER,
+                             input_names=["image"], output_names=["heatmaps"],
+                             dynamic_batch=True)  # fmt: skip
+    sess = ort_session(model, threads)
+
+    def fn(images: np.ndarray) -> np.ndarray:
+        out = sess.run(None, {"image": np.ascontiguousarray(images, dtype=np.float32)})
+        return np.asarray(out[0])
+
+    return fn
