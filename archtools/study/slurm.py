@@ -249,6 +249,7 @@ class SlurmLauncher:
             folder=study_dir / SUBMITIT_DIR,
             cluster=self.executor_kind,
             slurm_max_num_timeout=self.cluster.max_requeues,
+            local_max_num_timeout=self.cluster.max_requeues,
         )
         ex.update_parameters(**executor_parameters(self.cluster, study))
         return ex
@@ -290,7 +291,9 @@ def sacct_states(job_ids: Sequence[str]) -> Mapping[str, str]:
     """
     if not job_ids or shutil.which("sacct") is None:
         return {}
-    watcher = submitit.SlurmJob.watcher
+    from submitit.slurm.slurm import SlurmInfoWatcher
+
+    watcher = SlurmInfoWatcher(delay_s=0)  # a fresh one: no states cached from before
     for jid in job_ids:
         watcher.register_job(str(jid))
     watcher.update()
