@@ -70,6 +70,17 @@ def test_a_trimmed_checkpoint_of_an_unfinished_run_is_refused(tmp_path: Path) ->
         run_search(build_search_config(TINY), run, resume=True)
 
 
+def test_a_finished_run_without_its_optimiser_state_is_not_extended(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run_search(build_search_config(TINY), run)
+    with pytest.raises(ArchtoolsError, match="complete at step 2 and kept its weights only.*last"):
+        run_search(build_search_config({**TINY, "steps": 3}), run, resume=True)
+    kept = {**TINY, "keep_checkpoint": "last"}
+    run_search(build_search_config(kept), tmp_path / "last")
+    more = run_search(build_search_config({**kept, "steps": 3}), tmp_path / "last", resume=True)
+    assert more.summary["steps_done"] == 3 and more.summary["resumed_from"] == [2]
+
+
 def test_a_finished_training_run_keeps_its_weights_only(tmp_path: Path) -> None:
     from archtools.space import CANDIDATE_NAMES, Arch
     from archtools.spec import ArchSpec

@@ -82,7 +82,7 @@ def test_fp16_loss_scaling_path_of_both_steps(tmp_path: Path) -> None:
 def test_resume_onto_another_device_places_every_part(tmp_path: Path) -> None:
     run = tmp_path / "run"
     cfg = build_search_config({**TINY, "steps": 4, "checkpoint_every": 2, "impl": "naive",
-                               "prune": False})  # fmt: skip
+                               "prune": False, "keep_checkpoint": "last"})  # fmt: skip
     run_search(cfg.model_copy(update={"steps": 2}), run)
     ck = load_checkpoint(last_checkpoint_path(run))
     torch.manual_seed(123)  # anything but the checkpoint's state

@@ -47,9 +47,10 @@ def test_a_held_lock_refuses_with_pid_and_host(tmp_path: Path) -> None:
     run = tmp_path / "run"
     with RunLock(run), pytest.raises(ArchtoolsError, match=rf"in use by pid {os.getpid()} on \S+"):
         run_search(build_search_config({**TINY, "steps": 1}), run)
-    result = run_search(build_search_config({**TINY, "steps": 1, "checkpoint_every": 1}), run)
+    last = {**TINY, "checkpoint_every": 1, "keep_checkpoint": "last"}  # extended below
+    result = run_search(build_search_config({**last, "steps": 1}), run)
     assert result.summary["status"] == "complete"  # released: it ran
-    more = build_search_config({**TINY, "steps": 2, "checkpoint_every": 1})
+    more = build_search_config({**last, "steps": 2})
     with RunLock(run), pytest.raises(ArchtoolsError, match="in use by pid"):
         run_search(more, run, resume=True)  # a resume while the run lives is refused too
     assert run_search(more, run, resume=True).summary["steps_done"] == 2
@@ -143,12 +144,13 @@ def test_a_run_killed_before_its_first_checkpoint_restarts_with_the_named_flag(
 
 def test_resume_removes_the_temporaries_of_killed_checkpoint_writes(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    run_search(build_search_config({**TINY, "steps": 2, "checkpoint_every": 1}), run)
+    last = {**TINY, "checkpoint_every": 1, "keep_checkpoint": "last"}  # extended below
+    run_search(build_search_config({**last, "steps": 2}), run)
     # what a kill during torch.save leaves (atomic_open's temporary beside last.pt)
     left = [last_checkpoint_path(run).parent / ".last.pt.k1ll3d.tmp", run / ".run.json.x.tmp"]
     for p in left:
         p.write_bytes(b"\0" * 1024)
-    run_search(build_search_config({**TINY, "steps": 3, "checkpoint_every": 1}), run, resume=True)
+    run_search(build_search_config({**last, "steps": 3}), run, resume=True)
     assert not any(p.exists() for p in left)
     assert load_checkpoint(last_checkpoint_path(run))["step"] == 3
 

@@ -252,7 +252,17 @@ class RunLoop:
                         "is not complete: pass --restart to start it over",
                         where=str(path),
                     )
-                self.step = self.total if ck is None else int(ck["step"])
+                done = int(ck["step"]) if ck is not None else self._steps_done()
+                if done < self.total:
+                    raise ArchtoolsError(
+                        f"the run is complete at step {done} and kept "
+                        f"{'its weights only' if ck is not None else 'no checkpoint'} "
+                        f"(keep_checkpoint: {self.cfg.keep_checkpoint}): it cannot go on to step "
+                        f"{self.total} as if never stopped; run with keep_checkpoint: last to "
+                        "extend a run later, or pass --restart",
+                        where=str(path),
+                    )
+                self.step = done
                 self.finished = True
             else:
                 self.restore(ck)
@@ -260,6 +270,14 @@ class RunLoop:
         if not self.finished and self.rt.is_main:
             self.open_outputs(resume=self.how == "resume")
         self.rt.barrier()
+
+    def _steps_done(self) -> int:
+        """``run.json``'s ``steps_done`` (0 when unreadable)."""
+        try:
+            saved = json.loads((self.run_dir / RUN_NAME).read_text(encoding="utf-8"))
+            return int(saved["steps_done"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return 0
 
     def _complete(self) -> bool:
         if not self.rt.is_main:
