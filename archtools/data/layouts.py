@@ -39,7 +39,7 @@ def _synthetic(
         if have != want:
             raise ArchtoolsError(f"{name} is {have} but the network's is {want}", where=where)
     n = cfg.n if limit is None else min(cfg.n, limit)
-    return SyntheticDataset(n, cfg.height, cfg.width, cfg.keypoints, cfg.seed)
+    return SyntheticDataset(n, cfg.height, cfg.width, cfg.keypoints, cfg.seed, cfg.first)
 
 
 def _bop(

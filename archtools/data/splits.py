@@ -1,7 +1,10 @@
 """The train and validation sample sequences of a ``data`` block, for every layout.
 
-- ``synthetic`` without a directory: scenes ``0 .. train_size - 1`` train, the next
-  ``val_size`` validate (the object fixed by ``data_seed``);
+- ``synthetic`` without a directory: scenes ``0 .. train_size - 1`` train (``train_size``
+  None: the training scenes are streamed, :data:`~archtools.data.synthetic.SCENE_RANGES`'s
+  whole training range, which a run reads in step order and never repeats), ``val_size``
+  scenes from the validation range validate (``1,000,000,000 ..``; the object fixed by
+  ``data_seed``). Testing takes the test range (``2,000,000,000 ..``), which neither draws;
 - ``synthetic`` with a directory (``synthetic.json``), ``folder``, ``bop``: a seeded hold-out of
   ``val_fraction`` of the split, unless ``val_split`` names the layout's own validation set
   (a second annotation file, a second BOP split folder);
@@ -18,8 +21,8 @@ Example:
     >>> from archtools.data.options import DataConfig
     >>> sp = open_splits(DataConfig(), height=64, width=64, keypoints=9, train_size=6,
     ...                  val_size=2, val_fraction=0.25, data_seed=0)
-    >>> len(sp.train), len(sp.val), sp.val_from, sp.train.source(1)
-    (6, 2, 'synthetic scenes 6..7', 'synthetic scene 1 (seed 0)')
+    >>> len(sp.train), len(sp.val), sp.val_from, source_of(sp.train, 1)
+    (6, 2, 'synthetic scenes 1000000000..1000000001', 'synthetic scene 1 (seed 0)')
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from archtools.data.jsonutil import load_json
 from archtools.data.options import DataConfig
 from archtools.data.sample import Sample, SampleSequence
 from archtools.data.speedplus import KEYPOINTS_NAME, SpeedPlusDataset, read_keypoints_3d, split_json
-from archtools.data.synthetic import SyntheticDataset, read_descriptor
+from archtools.data.synthetic import SCENE_RANGES, SPLIT_SCENES, SyntheticDataset, read_descriptor
 from archtools.errors import ArchtoolsError
 
 
@@ -46,7 +49,8 @@ def source_of(samples: Sequence[Sample], index: int) -> str:
     if callable(fn):
         return str(fn(index))
     if isinstance(samples, SyntheticDataset):
-        return f"synthetic scene {index} (seed {samples.config.seed})"
+        c = samples.config
+        return f"synthetic scene {c.first + index} (seed {c.seed})"
     return f"item {index}"
 
 
@@ -77,9 +81,14 @@ class Subset(SampleSequence):
 class Splits:
     """The two sequences and where the validation one came from (for ``run.json``)."""
 
-    train: Subset
-    val: Subset
+    train: Sequence[Sample]
+    val: Sequence[Sample]
     val_from: str
+
+    @property
+    def streamed(self) -> bool:
+        """Whether the training scenes are streamed (never repeated) rather than a fixed set."""
+        return isinstance(self.train, SyntheticDataset) and len(self.train) == SPLIT_SCENES
 
 
 def _subset(seq: Sequence[Sample], fraction: float, seed: int, salt: int) -> Subset:
@@ -130,7 +139,7 @@ def _open(opts: DataConfig, split: str | None, height: int, width: int, keypoint
         if have != want:
             raise ArchtoolsError(f"{name} is {have} but the config's is {want}", where=str(root))
     _check_k(c.keypoints, keypoints, str(root))
-    return SyntheticDataset(c.n, c.height, c.width, c.keypoints, c.seed)
+    return SyntheticDataset(c.n, c.height, c.width, c.keypoints, c.seed, c.first)
 
 
 def data_keypoints(opts: DataConfig) -> int | None:
@@ -162,7 +171,7 @@ def open_splits(
     height: int,
     width: int,
     keypoints: int,
-    train_size: int,
+    train_size: int | None,
     val_size: int,
     val_fraction: float,
     data_seed: int,
@@ -174,13 +183,11 @@ def open_splits(
             different from the config's, a split too small to hold out from.
     """
     if opts.in_memory:
-        ds = SyntheticDataset(train_size + val_size, height, width, keypoints, data_seed)
-        last = train_size + val_size - 1
-        return Splits(
-            Subset(ds, range(train_size)),
-            Subset(ds, range(train_size, train_size + val_size)),
-            f"synthetic scenes {train_size}..{last}",
-        )
+        first = SCENE_RANGES["val"]
+        scenes_val = SyntheticDataset(val_size, height, width, keypoints, data_seed, first)
+        n = SPLIT_SCENES if train_size is None else train_size
+        scenes = SyntheticDataset(n, height, width, keypoints, data_seed, SCENE_RANGES["train"])
+        return Splits(scenes, scenes_val, f"synthetic scenes {first}..{first + val_size - 1}")
     val_name = opts.val_split
     if val_name is None and opts.layout == "speedplus":
         val_name = _speedplus_val(opts)

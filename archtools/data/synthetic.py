@@ -16,8 +16,17 @@ corners + centre of the model for K = 9 (the default), farthest-point samples ot
 behind the object itself still count as visible, as in BB8/PVNet-style training).
 
 A directory holding ``synthetic.json`` (``{"format": "archtools.synthetic/1", "seed": 0,
-"n": 100, "height": 64, "width": 64, "keypoints": 9}``; ``format`` optional) describes a data
-set: :func:`write_descriptor` writes it, :meth:`SyntheticDataset.from_descriptor` reads it.
+"n": 100, "height": 64, "width": 64, "keypoints": 9, "first": 2000000000}``; ``format``,
+``keypoints``, ``seed`` and ``first`` optional) describes a data set of the ``n`` scenes
+``first .. first + n - 1``: :func:`write_descriptor` writes it,
+:meth:`SyntheticDataset.from_descriptor` reads it.
+
+**Scene ranges.** The scenes of one ``seed`` are split by index so that nothing trains on a
+scene it is judged on (:data:`SCENE_RANGES`): training draws from ``0 .. 999,999,999`` (the
+first ``train_size`` scenes, or streamed ``0, 1, 2, ...`` in step order), validation from
+``1,000,000,000 ..`` and testing (``archtools eval`` without ``--data``, the study's test
+scenes) from ``2,000,000,000 ..``. Anyone can evaluate on unseen scenes with
+``SyntheticDataset(n, H, W, first=SCENE_RANGES["test"])``.
 
 Example:
     >>> ds = SyntheticDataset(n=4, height=64, width=64, seed=0)
@@ -59,6 +68,11 @@ _JITTER = 0.15
 _SPAN = (0.35, 0.60)
 _CENTRE_BOX = (0.35, 0.65)
 _POSE_TRIES = 200
+SCENE_RANGES: dict[str, int] = {"train": 0, "val": 1_000_000_000, "test": 2_000_000_000}
+"""The first scene index of each split (module docstring, "Scene ranges"); a split's scenes
+lie below the next split's first index."""
+SPLIT_SCENES = 1_000_000_000
+"""Scenes in each range of :data:`SCENE_RANGES`."""
 # Faces of the box whose corner i has x max if bit 2, y max if bit 1, z max if bit 0.
 _FACES = np.array(
     [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]]
@@ -205,9 +219,10 @@ class SyntheticConfig:
     width: int
     keypoints: int = 9
     seed: int = 0
+    first: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("n", "keypoints", "seed"):
+        for name in ("n", "keypoints", "seed", "first"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ArchtoolsError(f"synthetic {name} must be an integer >= 0, got {v!r}")
@@ -228,11 +243,17 @@ def write_descriptor(
     width: int,
     keypoints: int = 9,
     seed: int = 0,
+    first: int = 0,
 ) -> Path:
-    """Write ``DIR/synthetic.json`` (atomically) and return its path."""
+    """Write ``DIR/synthetic.json`` (atomically) and return its path.
+
+    ``first`` is the index of its first scene (e.g. ``SCENE_RANGES["test"]`` for scenes no
+    training run draws).
+    """
     import json
 
-    cfg = SyntheticConfig(n=n, height=height, width=width, keypoints=keypoints, seed=seed)
+    cfg = SyntheticConfig(n=n, height=height, width=width, keypoints=keypoints, seed=seed,
+                          first=first)  # fmt: skip
     path = Path(directory) / DESCRIPTOR_NAME
     atomic_write_text(path, json.dumps(cfg.to_dict(), indent=2) + "\n")
     return path
@@ -247,13 +268,13 @@ def read_descriptor(path: str | os.PathLike[str]) -> SyntheticConfig:
     fmt = root.get("format", SYNTHETIC_FORMAT)
     if fmt.value != SYNTHETIC_FORMAT:
         raise fmt.fail(f"unknown format {fmt.value!r} (expected {SYNTHETIC_FORMAT!r})")
-    known = {"format", "n", "height", "width", "keypoints", "seed"}
+    known = {"format", "n", "height", "width", "keypoints", "seed", "first"}
     if isinstance(root.value, dict):
         extra = sorted(set(root.value) - known)
         if extra:
             raise root.get(extra[0]).fail(f"unknown key (valid: {', '.join(sorted(known))})")
     vals = {k: root.get(k).integer(minimum=0) for k in ("n", "height", "width")}
-    for k, default in (("keypoints", 9), ("seed", 0)):
+    for k, default in (("keypoints", 9), ("seed", 0), ("first", 0)):
         vals[k] = root.get(k, default).integer(minimum=0)
     try:
         return SyntheticConfig(**vals)
@@ -264,16 +285,26 @@ def read_descriptor(path: str | os.PathLike[str]) -> SyntheticConfig:
 class SyntheticDataset(SampleSequence):
     """``n`` synthetic scenes of ``height x width``, each rendered on demand from (seed, index).
 
+    Item ``i`` is scene ``first + i`` (:data:`SCENE_RANGES`: ``first`` picks a split's range).
+
     Args:
         n: number of scenes.
         height: image height (32..8192, like every network input).
         width: image width.
         keypoints: K (9 = bbox corners + centre).
         seed: fixes the object and every scene.
+        first: the scene index of item 0.
+
+    Example:
+        >>> test = SyntheticDataset(2, 64, 64, first=SCENE_RANGES["test"])
+        >>> test[1].name == SyntheticDataset(1, 64, 64).sample(SCENE_RANGES["test"] + 1).name
+        True
     """
 
-    def __init__(self, n: int, height: int, width: int, keypoints: int = 9, seed: int = 0) -> None:
-        self.config = SyntheticConfig(n, height, width, keypoints, seed)
+    def __init__(
+        self, n: int, height: int, width: int, keypoints: int = 9, seed: int = 0, first: int = 0
+    ) -> None:
+        self.config = SyntheticConfig(n, height, width, keypoints, seed, first)
         self._shape, self.object = make_object(seed, keypoints)
         self.camera_matrix = camera_matrix(height, width)
 
@@ -281,16 +312,17 @@ class SyntheticDataset(SampleSequence):
     def from_descriptor(cls, path: str | os.PathLike[str]) -> SyntheticDataset:
         """The data set a ``synthetic.json`` (file or directory) describes."""
         c = read_descriptor(path)
-        return cls(c.n, c.height, c.width, c.keypoints, c.seed)
+        return cls(c.n, c.height, c.width, c.keypoints, c.seed, c.first)
 
     def __len__(self) -> int:
         return self.config.n
 
     def _sample(self, index: int) -> Sample:
-        return self.sample(index)
+        return self.sample(self.config.first + index)
 
     def sample(self, index: int) -> Sample:
-        """Scene ``index`` (any integer >= 0: the data set is unbounded, ``n`` is its length)."""
+        """Scene ``index`` itself (any integer >= 0, ``first`` not added: the scenes are
+        unbounded, ``n`` and ``first`` only say which of them the sequence holds)."""
         c = self.config
         rng = _rng(c.seed, 1, index)
         K = self.camera_matrix

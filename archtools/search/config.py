@@ -39,7 +39,7 @@ from archtools.data.options import RUNTIME_DATA_KEYS, DataConfig, as_block, merg
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, get_convention, space_costs
 from archtools.io import atomic_write_text, read_text_file
-from archtools.search.schedules import DEFAULT_LAMBDA, DEFAULT_LR_ARCH, ScheduleKind
+from archtools.search.schedules import DEFAULT_LAMBDA, DEFAULT_LR_ARCH, LrScheduleKind, ScheduleKind
 from archtools.space.macro import MAX_SIZE, MIN_SIZE, parse_resolution
 from archtools.space.searchspace import SearchSpace
 from archtools.space.selection import (
@@ -52,7 +52,10 @@ from archtools.space.shapes import propagate
 
 CONFIG_NAME = "config.yaml"
 DEFAULT_STEPS = 30
-"""Steps of a search or training run that gives neither ``steps`` nor ``epochs``."""
+"""Steps of a search that gives neither ``steps`` nor ``epochs``."""
+DEFAULT_TRAIN_STEPS = 2400
+"""Steps of a training run that gives neither ``steps`` nor ``epochs`` (the measured recipe,
+``reports/train-synthetic.md``)."""
 RESUMABLE_KEYS = frozenset(
     {
         "steps",
@@ -84,7 +87,12 @@ class RunConfig(BaseModel):
         description="the data block (archtools.data.options: dir, layout, object, split, "
         "subset, augment, on_error, num_workers, ...); a string: 'synthetic' or a folder",
     )
-    train_size: int = Field(64, ge=1, description="synthetic scenes in the train split")
+    train_size: int | None = Field(
+        64,
+        ge=1,
+        description="synthetic scenes in the train split (null or 'stream': streamed, never "
+        "repeated; archtools.data.splits)",
+    )
     val_size: int = Field(32, ge=1, description="synthetic scenes in the validation split")
     val_fraction: float = Field(0.25, gt=0, lt=1, description="folder data: share held out")
     data_seed: int = Field(0, ge=0, description="fixes the synthetic object and scenes")
@@ -95,7 +103,16 @@ class RunConfig(BaseModel):
     epochs: int | None = Field(None, ge=1)
     batch_size: int = Field(4, ge=1, description="per process")
     # optimiser of the weights
-    lr_weights: float = Field(1e-3, gt=0)
+    lr_weights: float = Field(1e-3, gt=0, description="the weights' (peak) learning rate")
+    lr_schedule: LrScheduleKind = Field(
+        "constant",
+        description="the weights' learning rate over the run: constant, onecycle (torch's "
+        "OneCycleLR: warm-up from lr/25, then cosine to lr/25e4) or cosine (warm-up, then "
+        "cosine to 0); archtools.search.schedules.lr_at",
+    )
+    lr_warmup: float = Field(
+        0.3, ge=0, lt=1, description="share of the steps spent warming up (onecycle, cosine)"
+    )
     weight_decay: float = Field(0.01, ge=0)
     grad_clip: float = Field(1.0, gt=0)
     # runtime
@@ -126,6 +143,11 @@ class RunConfig(BaseModel):
     )
     channels_last: bool = Field(False, description="CUDA: model and inputs channels-last")
     convention: str = DEFAULT_CONVENTION
+
+    @field_validator("train_size", mode="before")
+    @classmethod
+    def _stream(cls, v: Any) -> Any:
+        return None if v == "stream" else v
 
     @model_validator(mode="before")
     @classmethod
@@ -306,7 +328,41 @@ class SearchConfig(RunConfig):
 
 
 class TrainConfig(RunConfig):
-    """Training a discrete network from a spec; ``height``/``width``/``keypoints`` default to it."""
+    """Training a discrete network from a spec; ``height``/``width``/``keypoints`` default to it.
+
+    The defaults are the measured recipe (``reports/train-synthetic.md``): synthetic scenes
+    streamed (never repeated), batch 16, AdamW with the one-cycle schedule to 4e-3, the KL
+    heatmap loss, 2400 steps; 200 validation scenes scored (keypoint error in pixels, ADD(-S))
+    at every checkpoint, the best kept.
+    """
+
+    train_size: int | None = Field(
+        None,
+        ge=1,
+        description="synthetic scenes in the train split (null or 'stream': streamed, never "
+        "repeated; archtools.data.splits)",
+    )
+    val_size: int = Field(200, ge=1, description="synthetic scenes in the validation split")
+    batch_size: int = Field(16, ge=1, description="per process")
+    lr_weights: float = Field(4e-3, gt=0, description="the weights' (peak) learning rate")
+    lr_schedule: LrScheduleKind = Field(
+        "onecycle",
+        description="the weights' learning rate over the run: constant, onecycle (torch's "
+        "OneCycleLR: warm-up from lr/25, then cosine to lr/25e4) or cosine (warm-up, then "
+        "cosine to 0); archtools.search.schedules.lr_at",
+    )
+    checkpoint_every: int = Field(200, ge=1)
+    select: Literal["best", "last"] = Field(
+        "best",
+        description="which weights model.pt keeps: best (lowest validation keypoint error of "
+        "the checkpoints) or last",
+    )
+
+    def resolved_steps(self, steps_per_epoch: int) -> int:
+        """Total steps: ``steps``, or ``epochs * steps_per_epoch``, or the recipe's default."""
+        if self.steps is None and self.epochs is None:
+            return DEFAULT_TRAIN_STEPS
+        return super().resolved_steps(steps_per_epoch)
 
 
 def _first_error(exc: ValidationError, source: str | None) -> ArchtoolsError:

@@ -12,9 +12,12 @@ rank, world size): each rank owns a fixed shard of the split (items ``rank, rank
 ...``), epoch ``e`` shuffles that shard with a generator seeded by ``(seed, e)``, step ``s``
 takes the ``s``-th slice of it. The augmentation of an item is a pure function of (seed, step,
 rank, index) too. A resumed run thus sees the very batches and images it would have seen, and
-no sampler state needs checkpointing. :meth:`BatchOrder.indices` returns a list that also
-carries its step and order, which is how :meth:`CachedSplit.batch` knows what to prefetch and
-how to augment.
+no sampler state needs checkpointing. With streamed synthetic scenes (``train_size: null``,
+:mod:`archtools.data.splits`) :class:`StreamOrder` takes the place of the shuffle: step ``s``
+of rank ``r`` reads the scenes ``((s - 1) * world + r) * batch_size + b``, so no scene is read
+twice in a run (:func:`batch_order` picks the order of a split). :meth:`BatchOrder.indices`
+returns a list that also carries its step and order, which is how :meth:`CachedSplit.batch`
+knows what to prefetch and how to augment.
 
 Example:
     >>> order = BatchOrder(n=10, batch_size=2, seed=0)
@@ -47,7 +50,7 @@ class StepIndices(list[int]):
     """The item indices of one step's batch, with the step and the order that made them."""
 
     step: int
-    order: BatchOrder
+    order: BatchOrder | StreamOrder
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,52 @@ class BatchOrder:
         return out
 
 
+@dataclass(frozen=True)
+class StreamOrder:
+    """The batches of a streamed split: consecutive scenes in step order, never repeated.
+
+    Attributes:
+        n: scenes in the stream (its end is never reached by a real run).
+        batch_size: items per process and step.
+        seed: unused by the order (kept for the same interface as :class:`BatchOrder`).
+        rank: this process's rank.
+        world: number of processes.
+
+    Example:
+        >>> o = StreamOrder(n=10**9, batch_size=2, seed=0, rank=1, world=2)
+        >>> list(o.indices(1)), list(o.indices(2)), o.epoch_of(5)
+        ([2, 3], [6, 7], 0)
+    """
+
+    n: int
+    batch_size: int
+    seed: int
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def steps_per_epoch(self) -> int:
+        """Steps until the stream would run out (one "epoch" is the whole stream)."""
+        return self.n // (self.batch_size * self.world)
+
+    def epoch_of(self, step: int) -> int:
+        """0-based epoch of a 1-based step (0 until the stream runs out)."""
+        return (step - 1) // self.steps_per_epoch
+
+    def indices(self, step: int) -> StepIndices:
+        """The scene indices of this rank's batch at a 1-based step.
+
+        Raises:
+            ArchtoolsError: the step lies beyond the end of the stream.
+        """
+        if step > self.steps_per_epoch:
+            raise ArchtoolsError(f"step {step} reads past the {self.n} streamed scenes")
+        first = ((step - 1) * self.world + self.rank) * self.batch_size
+        out = StepIndices(range(first, first + self.batch_size))
+        out.step, out.order = step, self
+        return out
+
+
 class CachedSplit:
     """One split for a trainer: checked items, cached images, batches on the device.
 
@@ -124,6 +173,7 @@ class CachedSplit:
         self.items, self.origin = items, origin
         self.num_workers, self.pin_memory = num_workers, pin_memory
         self.persistent_workers = persistent_workers
+        self.streamed = False
         self._loader: StepLoader | None = None
 
     def __len__(self) -> int:
@@ -188,22 +238,35 @@ def config_splits(cfg: RunConfig) -> tuple[CachedSplit, CachedSplit]:
     rank, world = _rank_world()
     cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
     pin = cuda if opts.pin_memory is None else opts.pin_memory
-    total = len(sp.train) + len(sp.val)
+    stream = sp.streamed
+    total = len(sp.val) + (0 if stream else len(sp.train))
     out = []
-    origins = (f"{opts.layout} {opts.dir or '(in memory)'} split {opts.split or '(default)'}",
-               sp.val_from)  # fmt: skip
+    where = f"{opts.layout} {opts.dir or '(in memory)'} split {opts.split or '(default)'}"
+    origins = (f"{where}, streamed" if stream else where, sp.val_from)
     for seq, aug, origin in zip((sp.train, sp.val), (opts.augment_on(), False), origins,
                                 strict=True):  # fmt: skip
+        streamed = stream and seq is sp.train  # rendered when used: nothing checked or cached
         items = SplitItems(
             seq, height=cfg.height, width=cfg.width, keypoints=cfg.keypoints,
             sigma=cfg.heatmap_sigma, augment=opts.augment if aug else None,
             gap=opts.domain_gap_on(), seed=cfg.seed,
-            shard=shard_indices(len(seq), rank, world), on_error=opts.on_error,
-            cache_bytes=opts.cache_mb * 2**20 * len(seq) // max(1, total),
+            shard=[] if streamed else shard_indices(len(seq), rank, world),
+            on_error=opts.on_error,
+            cache_bytes=0 if streamed else opts.cache_mb * 2**20 * len(seq) // max(1, total),
             num_workers=opts.num_workers,
         )  # fmt: skip
-        out.append(CachedSplit(items, opts.num_workers, pin, opts.persistent_workers, origin))
+        split = CachedSplit(items, opts.num_workers, pin, opts.persistent_workers, origin)
+        split.streamed = streamed
+        out.append(split)
     return out[0], out[1]
+
+
+def batch_order(
+    split: CachedSplit, batch_size: int, seed: int, rank: int = 0, world: int = 1
+) -> BatchOrder | StreamOrder:
+    """The batch order of a split: :class:`StreamOrder` when it is streamed, else shuffled."""
+    kind = StreamOrder if split.streamed else BatchOrder
+    return kind(len(split), batch_size, seed, rank, world)
 
 
 class _Gathers(Protocol):

@@ -118,3 +118,54 @@ class SearchSchedules:
             "lr_arch": self.lr_arch.value(t),
             "tau": self.tau.value(t),
         }
+
+
+LrScheduleKind = Literal["constant", "onecycle", "cosine"]
+"""The shapes of the weights' learning rate (config key ``lr_schedule``)."""
+ONECYCLE_DIV = 25.0
+"""One-cycle: the first learning rate is ``peak / ONECYCLE_DIV`` (torch's ``div_factor``)."""
+ONECYCLE_FINAL_DIV = 1e4
+"""One-cycle: the last is the first ``/ ONECYCLE_FINAL_DIV`` (torch's ``final_div_factor``)."""
+
+
+def _cos(start: float, end: float, pct: float) -> float:
+    return end + (start - end) / 2.0 * (math.cos(math.pi * pct) + 1.0)
+
+
+def lr_at(kind: str, peak: float, step: int, total: int, warmup: float = 0.3) -> float:
+    """The weights' learning rate at step ``step`` (1-based) of ``total``: a pure function,
+    so a resumed run recomputes it and no scheduler state is checkpointed.
+
+    - ``constant``: ``peak`` throughout;
+    - ``onecycle``: ``torch.optim.lr_scheduler.OneCycleLR`` (``max_lr=peak``,
+      ``pct_start=warmup``, cosine annealing, ``div_factor`` 25, ``final_div_factor`` 1e4):
+      step ``s`` gets the rate that scheduler sets after ``s - 1`` of its steps (a test holds
+      the two equal);
+    - ``cosine``: a linear warm-up over ``round(warmup * total)`` steps from ``peak / total``
+      to ``peak``, then half a cosine to 0 at the step after the last.
+
+    Example:
+        >>> [round(lr_at("onecycle", 4e-3, s, 10), 6) for s in (1, 3, 4, 10)]
+        [0.00016, 0.004, 0.003802, 0.0]
+        >>> lr_at("cosine", 1.0, 1, 4, warmup=0.5), lr_at("cosine", 1.0, 3, 4, warmup=0.5)
+        (0.5, 0.75)
+    """
+    if kind == "constant":
+        return peak
+    if kind == "onecycle":
+        n = step - 1
+        first = peak / ONECYCLE_DIV
+        up_end = float(warmup * total) - 1.0
+        if n <= up_end:
+            return _cos(first, peak, n / up_end if up_end > 0 else 1.0)
+        span = (total - 1) - up_end
+        return _cos(peak, first / ONECYCLE_FINAL_DIV, (n - up_end) / span if span > 0 else 1.0)
+    if kind == "cosine":
+        w = round(warmup * total)
+        if step <= w:
+            return peak * step / w
+        return _cos(peak, 0.0, (step - w) / (total - w + 1))
+    raise ArchtoolsError(f"unknown learning-rate schedule {kind!r} (valid: {LR_SCHEDULES})")
+
+
+LR_SCHEDULES: tuple[str, ...] = get_args(LrScheduleKind)

@@ -1,15 +1,28 @@
 """Training a discrete network from a spec on the search's data (``archtools train SPEC``).
 
-The same data, batch order, optimiser settings (AdamW, lr 1e-3, clipping at 1.0, the config's
-AMP) as the search, and the same loop (:mod:`archtools.search.loop`: run directory and lock,
-checkpoints, resume, the non-finite stop, SIGTERM), for one network built by
-:func:`archtools.nn.build_network`. It trains at the spec's input size unless the config says
-otherwise.
+The same data layouts and the same loop as the search (:mod:`archtools.search.loop`: run
+directory and lock, checkpoints, resume, the non-finite stop, SIGTERM), for one network built by
+:func:`archtools.nn.build_network`, with the recipe of :class:`~archtools.search.config.
+TrainConfig` (measured in ``reports/train-synthetic.md``): synthetic scenes streamed from
+``(data_seed, index)`` so that no scene is seen twice (``train_size: null``), batch 16, AdamW
+with clipping at 1.0 and the one-cycle learning rate to 4e-3 (:func:`archtools.search.
+schedules.lr_at`, a pure function of the step), the KL heatmap loss. It trains at the spec's
+input size unless the config says otherwise.
+
+At every checkpoint the network is scored on the validation split (synthetic: scenes of the
+validation range, which training never draws, :data:`archtools.data.synthetic.SCENE_RANGES`):
+the task loss, the mean keypoint error in original-image pixels (argmax decoding) and, for
+samples with a pose, the ADD(-S) accuracy at 0.1 x diameter (EPnP + refinement,
+:mod:`archtools.pose.evaluate`). With ``select: best`` (default) the weights of the checkpoint
+with the lowest keypoint error are kept (inside ``checkpoints/last.pt``, so that a resumed run
+keeps the same ones) and become ``model.pt``; ``select: last`` keeps the last step's.
 
 Run directory: ``config.yaml``, ``spec.json`` (the spec trained), ``scalars.csv`` (``step,
-epoch, loss_train, lr, grad_norm, loss_val``; ``loss_val`` at checkpoint steps only),
-``checkpoints/last.pt``, ``model.pt`` (for ``archtools eval``: ``{"format", "outputs", "state_dict",
-"spec", "config", "step", "loss_val"}``, loads with ``weights_only=True``) and ``run.json``.
+epoch, loss_train, lr, grad_norm, loss_val, kp_err_px, add_s``; the last three at checkpoint
+steps only), ``checkpoints/last.pt``, ``model.pt`` (for
+``archtools eval``: ``{"format", "outputs", "state_dict", "spec", "config", "step",
+"loss_val", "kp_err_px", "add_s"}``, loads with ``weights_only=True``) and ``run.json``
+(``recipe``: the schedule, data and selection; ``best``: the step and scores kept).
 
 Example:
     >>> from archtools.search.config import build_train_config
@@ -19,30 +32,40 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from archtools.data.sample import Sample
 from archtools.errors import ArchtoolsError
 from archtools.flops import GFLOP, arch_cost
 from archtools.nn.network import build_network
+from archtools.pose.decode import Kind, heatmaps_to_keypoints
+from archtools.pose.evaluate import evaluate_sample
 from archtools.search.checkpoint import MODEL_FORMAT, save_checkpoint
 from archtools.search.config import CONFIG_NAME, TrainConfig, save_config
-from archtools.search.data import BatchOrder, CachedSplit, config_splits, data_summary
+from archtools.search.data import CachedSplit, batch_order, config_splits, data_summary
 from archtools.search.loop import Hooks, RunLoop
 from archtools.search.objective import heatmap_loss
 from archtools.search.rundir import MODEL_NAME, SPEC_NAME
 from archtools.search.runtime import Runtime
+from archtools.search.schedules import lr_at
 from archtools.search.trace import CsvAppender, truncate_csv
 from archtools.spec import ArchSpec, save_spec, spec_to_dict
 
 __all__ = ["MODEL_NAME", "SPEC_NAME", "TRAIN_FORMAT", "TrainResult", "Training", "train_network"]
 
 TRAIN_FORMAT = "archtools.train-checkpoint/1"
-TRAIN_SCALARS = ("step", "epoch", "loss_train", "lr", "grad_norm", "loss_val")
+TRAIN_SCALARS = (
+    "step", "epoch", "loss_train", "lr", "grad_norm", "loss_val", "kp_err_px", "add_s",
+)  # fmt: skip
+ADD_S_THRESHOLD = 0.1
+"""ADD(-S) threshold of the validation scores, as a fraction of the diameter."""
 
 
 @dataclass
@@ -58,11 +81,29 @@ class TrainResult:
     note: str | None = None
 
 
-def _val_loss(model: nn.Module, split: CachedSplit, rt: Runtime, cfg: TrainConfig) -> float:
-    """Mean task loss over the validation split (eval mode; this rank's data only)."""
+def _scoring_sample(s: Sample) -> Sample:
+    """``s`` without its image (what scoring keeps of a validation sample)."""
+    return dataclasses.replace(s, image=np.zeros((0, 0, 3), np.uint8))
+
+
+def validate(
+    model: nn.Module,
+    split: CachedSplit,
+    rt: Runtime,
+    cfg: TrainConfig,
+    samples: list[Sample],
+) -> dict[str, float]:
+    """The validation scores: ``loss_val``, ``kp_err_px`` and ``add_s`` (module docstring).
+
+    ``samples`` are the split's samples without images, in item order (:func:`_scoring_sample`):
+    the keypoints are decoded from the network's maps in input pixels and mapped back through
+    each sample's crop. ``add_s`` is NaN when no sample has a pose.
+    """
     model.eval()
     total = torch.zeros((), dtype=torch.float64, device=rt.device)
-    count = 0
+    kind: Kind = "logits" if cfg.task_loss == "kl" else "heatmap"
+    errors: list[float] = []
+    correct: list[bool] = []
     with torch.no_grad():
         for start in range(0, len(split), cfg.batch_size):
             idx = list(range(start, min(len(split), start + cfg.batch_size)))
@@ -70,9 +111,26 @@ def _val_loss(model: nn.Module, split: CachedSplit, rt: Runtime, cfg: TrainConfi
             with rt.autocast():
                 out = model(x)
             total += heatmap_loss(out, y, w, cfg.task_loss).double() * len(idx)
-            count += len(idx)
+            xy, _ = heatmaps_to_keypoints(
+                out.float().cpu().numpy().astype(np.float64), cfg.height, cfg.width,
+                method="argmax", kind=kind,
+            )  # fmt: skip
+            for i, kp in zip(idx, xy, strict=True):
+                s = samples[i]
+                kp_orig = kp if s.crop is None else s.crop.to_original(kp)
+                if s.has_pose:
+                    rec = evaluate_sample(s, kp_orig, threshold=ADD_S_THRESHOLD)
+                    errors.append(rec.keypoint_error_px)
+                    correct.append(rec.correct)
+                else:
+                    diff = np.asarray(kp_orig) - s.keypoints_original
+                    errors.append(float(np.linalg.norm(diff, axis=1).mean()))
     model.train()
-    return float(total) / max(1, count)
+    return {
+        "loss_val": float(total) / max(1, len(split)),
+        "kp_err_px": float(np.mean(errors)) if errors else float("nan"),
+        "add_s": float(np.mean(correct)) if correct else float("nan"),
+    }
 
 
 def train_network(
@@ -98,6 +156,11 @@ def train_network(
         return Training(spec, cfg, out, rt, resume, restart=restart, hooks=hooks).run()
     finally:
         rt.close()
+
+
+def _round(v: Any) -> float | None:
+    """A score for JSON: rounded to 6 digits, NaN as None."""
+    return None if v is None or v != v else round(float(v), 6)
 
 
 class Training(RunLoop):
@@ -134,7 +197,7 @@ class Training(RunLoop):
         try:
             self.train, self.val = config_splits(cfg)
             self.data_report = data_summary(rt, self.train, self.val)
-            self.order = BatchOrder(len(self.train), cfg.batch_size, cfg.seed, rt.rank, rt.world)
+            self.order = batch_order(self.train, cfg.batch_size, cfg.seed, rt.rank, rt.world)
             self.total = cfg.resolved_steps(self.order.steps_per_epoch)
             self.net = self.to_device(build_network(spec))
             self.model: nn.Module = self.wrap_ddp(self.net)
@@ -143,6 +206,10 @@ class Training(RunLoop):
             )
             self.scaler = rt.grad_scaler()
             self.loss_val = float("nan")
+            self.scores: dict[str, float] = {}
+            self.best: dict[str, Any] | None = None  # step and scores of the kept weights
+            self.best_state: dict[str, Tensor] | None = None
+            self._val_samples: list[Sample] | None = None
             self.log: CsvAppender | None = None
             self.pending: list[tuple[int, Tensor, Tensor, float]] = []
             self.vals: dict[int, float] = {}
@@ -160,6 +227,8 @@ class Training(RunLoop):
             "optimizers": {"weights": self.opt.state_dict()},
             "scalers": {"weights": self.scaler.state_dict()},
             "loss_val": self.loss_val,
+            "best": self.best,
+            "best_state_dict": self.best_state,
             "spec": spec_to_dict(self.spec),
         }
 
@@ -169,6 +238,10 @@ class Training(RunLoop):
         self.opt.load_state_dict(ck["optimizers"]["weights"])
         self.scaler.load_state_dict(ck["scalers"]["weights"])
         self.loss_val = float(ck.get("loss_val", float("nan")))
+        best = ck.get("best")
+        self.best = dict(best) if isinstance(best, dict) else None
+        state = ck.get("best_state_dict")
+        self.best_state = dict(state) if isinstance(state, dict) else None
 
     def open_outputs(self, resume: bool) -> None:
         """``config.yaml``, ``spec.json`` and the scalar log (cut back on resume)."""
@@ -210,7 +283,24 @@ class Training(RunLoop):
             "device": str(self.rt.device),
             "amp": self.rt.amp,
             "wall_s": round(self.wall(), 3),
-            "loss_val": None if self.loss_val != self.loss_val else round(self.loss_val, 6),
+            "loss_val": _round(self.loss_val),
+            "scores": {k: _round(v) for k, v in self.scores.items()},
+            "best": self.best,
+            "recipe": {
+                "lr_schedule": cfg.lr_schedule,
+                "lr_peak": cfg.lr_weights,
+                "lr_warmup": cfg.lr_warmup,
+                "lr_last": lr_at(
+                    cfg.lr_schedule, cfg.lr_weights, max(1, self.step), self.total, cfg.lr_warmup
+                ),
+                "batch_size": cfg.batch_size,
+                "task_loss": cfg.task_loss,
+                "heatmap_sigma": cfg.heatmap_sigma,
+                "train_scenes": "streamed" if self.train.streamed else len(self.train),
+                "scenes_seen": self.step * cfg.batch_size * self.rt.world,
+                "val_scenes": len(self.val),
+                "select": cfg.select,
+            },
             "failure": failure,
         }
 
@@ -221,6 +311,9 @@ class Training(RunLoop):
         x, y, w = self.train.batch(self.order.indices(s), self.rt.device)
         x = self.inputs(s, "train", x)
         self.opt.zero_grad(set_to_none=True)
+        lr = lr_at(cfg.lr_schedule, cfg.lr_weights, s, self.total, cfg.lr_warmup)
+        for group in self.opt.param_groups:
+            group["lr"] = lr
         with self.rt.autocast():
             out = self.model(x)
         loss = heatmap_loss(out, y, w, cfg.task_loss)
@@ -231,7 +324,6 @@ class Training(RunLoop):
         self.scaler.step(self.opt)
         self.scaler.update()
         self.step = s
-        lr = float(self.opt.param_groups[0]["lr"])
         self.pending.append((s, loss.detach(), norm.detach(), lr))
 
     def flush(self, upto: int) -> None:
@@ -246,15 +338,35 @@ class Training(RunLoop):
             .tolist()
         )
         at_ck = upto % self.cfg.checkpoint_every == 0 or upto == self.total
-        if at_ck and upto == self.step:  # a checkpoint step: validate before logging it
-            self.loss_val = _val_loss(self.model, self.val, self.rt, self.cfg)
+        scored = at_ck and upto == self.step
+        if scored:  # a checkpoint step: validate before logging it
+            self.score(upto)
         out = []
         for i, (s, _, _, lr) in enumerate(rows):
-            val: float | str = self.loss_val if (s == upto and at_ck and upto == self.step) else ""
-            out.append((s, self.order.epoch_of(s), flat[2 * i], lr, flat[2 * i + 1], val))
+            vals: tuple[float | str, ...] = ("", "", "")
+            if s == upto and scored:
+                sc = self.scores
+                vals = (sc["loss_val"], sc["kp_err_px"], sc["add_s"])
+            out.append((s, self.order.epoch_of(s), flat[2 * i], lr, flat[2 * i + 1], *vals))
         self.last_loss = flat[-2]
         if self.log is not None:
             self.log.write_rows(out)
+
+    def score(self, step: int) -> None:
+        """Validate at ``step``; keep the weights when the keypoint error is the lowest yet."""
+        if self._val_samples is None:
+            seq = self.val.items.samples
+            self._val_samples = [_scoring_sample(seq[i]) for i in range(len(seq))]
+        self.scores = validate(self.model, self.val, self.rt, self.cfg, self._val_samples)
+        self.loss_val = self.scores["loss_val"]
+        err = self.scores["kp_err_px"]
+        if self.cfg.select == "best" and (
+            self.best is None or not (err >= float(self.best["kp_err_px"]))
+        ):
+            self.best = {"step": step, **{k: _round(v) for k, v in self.scores.items()}}
+            self.best_state = {
+                k: v.detach().to("cpu", copy=True) for k, v in self.net.state_dict().items()
+            }
 
     def train_step(self, s: int) -> tuple[float, float]:
         """One step with its row written at once (what a benchmark times); (loss, norm)."""
@@ -276,13 +388,17 @@ class Training(RunLoop):
             return TrainResult(self.out, float(saved.get("loss_val") or "nan"), saved, note)
         cfg = self.cfg
         if self.rt.is_main:
+            kept = self.best if self.best_state is not None else None
+            scores = kept or {"step": self.step, **self.scores}
             final = {
                 "format": MODEL_FORMAT,
-                "state_dict": self.net.state_dict(),
+                "state_dict": self.best_state if kept else self.net.state_dict(),
                 "spec": spec_to_dict(self.spec),
                 "config": cfg.to_dict(),
-                "step": self.step,
-                "loss_val": self.loss_val,
+                "step": int(scores["step"]),
+                "loss_val": scores.get("loss_val", self.loss_val),
+                "kp_err_px": scores.get("kp_err_px"),
+                "add_s": scores.get("add_s"),
                 # what the head's maps are, for `archtools eval` decoding: KL-trained maps are
                 # logits of a spatial softmax, MSE-trained ones are heatmaps
                 "outputs": "logits" if cfg.task_loss == "kl" else "heatmap",
