@@ -19,8 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from archtools.flops.conventions import DEFAULT_CONVENTION, GFLOP, Convention
-from archtools.flops.tables import DEFAULT_KEYPOINTS, ArchCost, arch_cost
-from archtools.space.arch import Arch
+from archtools.flops.tables import ArchCost, arch_cost, as_arch
 from archtools.space.macro import FUSION_CHANNELS, STEM_CHANNELS
 
 
@@ -52,10 +51,10 @@ def _share(x: int, total: int) -> str:
 
 
 def cost_table(
-    arch: Arch,
-    height: int,
-    width: int,
-    keypoints: int = DEFAULT_KEYPOINTS,
+    arch: Any,
+    height: int | None = None,
+    width: int | None = None,
+    keypoints: int | None = None,
     convention: str | Convention = DEFAULT_CONVENTION,
     *,
     name: str = "",
@@ -65,9 +64,9 @@ def cost_table(
     """Per-layer FLOPs, params and share of one architecture (the ``archtools flops`` output).
 
     Args:
-        arch: the architecture.
-        height, width: input resolution.
-        keypoints: heatmaps K.
+        arch: the architecture, or a spec (:class:`archtools.spec.ArchSpec`).
+        height, width: input resolution (a spec's own when left out).
+        keypoints: heatmaps K (a spec's own, else 9, when left out).
         convention: FLOPs convention.
         name: the spec's name (for the summary and the payload).
         source: where the spec came from (a path), for the summary.
@@ -76,6 +75,7 @@ def cost_table(
     Returns:
         The cost table.
     """
+    arch, height, width, keypoints = as_arch(arch, height, width, keypoints)
     cost = arch_cost(arch, height, width, keypoints, convention, training)
     total = cost.total_flops
     sc = cost.costs

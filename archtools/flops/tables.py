@@ -313,15 +313,54 @@ class ArchCost:
         return dict(out)
 
 
+def as_arch(
+    arch: Any, height: int | None, width: int | None, keypoints: int | None
+) -> tuple[Arch, int, int, int]:
+    """(arch, height, width, keypoints) of an :class:`Arch` or a spec (anything with
+    ``to_arch()``, ``input`` and ``keypoints``, e.g. :class:`archtools.spec.ArchSpec`): the
+    figures given win; a spec gives its own for those left out.
+
+    Raises:
+        ArchtoolsError: not an architecture, or an Arch without a resolution.
+    """
+    from archtools.errors import ArchtoolsError
+
+    if isinstance(arch, Arch):
+        if height is None or width is None:
+            raise ArchtoolsError("an Arch has no resolution: give height and width")
+        return arch, height, width, DEFAULT_KEYPOINTS if keypoints is None else keypoints
+    to_arch = getattr(arch, "to_arch", None)
+    if to_arch is None:
+        raise ArchtoolsError(f"expected an Arch or an ArchSpec, got {type(arch).__name__}")
+    h = arch.input.height if height is None else height
+    w = arch.input.width if width is None else width
+    return to_arch(), h, w, arch.keypoints if keypoints is None else keypoints
+
+
 def arch_cost(
-    arch: Arch,
-    height: int,
-    width: int,
-    keypoints: int = DEFAULT_KEYPOINTS,
+    arch: Any,
+    height: int | None = None,
+    width: int | None = None,
+    keypoints: int | None = None,
     convention: str | Convention = DEFAULT_CONVENTION,
     training: bool = False,
 ) -> ArchCost:
-    """The cost of a discrete architecture, with every op listed by path."""
+    """The cost of a discrete architecture, with every op listed by path.
+
+    Args:
+        arch: an :class:`Arch`, or a spec (:class:`archtools.spec.ArchSpec`).
+        height, width: the input resolution (a spec's own when left out).
+        keypoints: heatmaps K (a spec's own, else 9, when left out).
+        convention: the FLOPs convention.
+        training: count training mode.
+
+    Example:
+        >>> from archtools.spec import ArchSpec
+        >>> spec = ArchSpec.from_arch(Arch((1,) * 16, 0), name="s", height=64, width=64)
+        >>> arch_cost(spec).total_flops == arch_cost(spec.to_arch(), 64, 64).total_flops
+        True
+    """
+    arch, height, width, keypoints = as_arch(arch, height, width, keypoints)
     costs = space_costs(height, width, keypoints, convention, training)
     conv = get_convention(costs.convention)
     shapes = costs.shapes
