@@ -21,7 +21,13 @@ import torch
 
 from archtools.nn.backend import PROBE_STEPS, PROBE_WARMUP, machine_fingerprint, read_cached
 from archtools.search.config import build_search_config
-from archtools.search.implprobe import PROBE_MIN_STEPS, decide_impl, probe, run_shape
+from archtools.search.implprobe import (
+    CLEARLY_SLOWER,
+    PROBE_MIN_STEPS,
+    decide_impl,
+    probe,
+    run_shape,
+)
 from archtools.search.runtime import Runtime
 from archtools.search.trainer import Search
 
@@ -42,9 +48,10 @@ def _own_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 def paced(naive_s: float, fused_s: float) -> Callable[[], float]:
     """A clock under which each naive step takes ``naive_s`` and each fused one ``fused_s``.
 
-    The probe reads the clock at the start and the end of each step, naive's steps first.
+    The probe reads the clock at the start and the end of each step, warm-up steps included,
+    fused's steps first.
     """
-    per_step = [naive_s] * (PROBE_WARMUP + PROBE_STEPS) + [fused_s] * (PROBE_WARMUP + PROBE_STEPS)
+    per_step = [fused_s] * (PROBE_WARMUP + PROBE_STEPS) + [naive_s] * (PROBE_WARMUP + PROBE_STEPS)
     now = [0.0]
     calls = [0]
 
@@ -70,7 +77,9 @@ def _refuse() -> Any:
     raise AssertionError("the cached verdict was there: nothing should be timed")
 
 
-@pytest.mark.parametrize(("naive_s", "fused_s", "impl"), [(2.0, 1.0, "fused"), (1.0, 3.0, "naive")])
+@pytest.mark.parametrize(
+    ("naive_s", "fused_s", "impl"), [(2.0, 1.0, "fused"), (1.25, 1.0, "fused"), (1.0, 3.0, "naive")]
+)
 def test_the_choice_follows_the_timings(naive_s: float, fused_s: float, impl: str) -> None:
     cfg = build_search_config(TINY).resolved()
     rt = Runtime.create("cpu", "off")
@@ -78,8 +87,11 @@ def test_the_choice_follows_the_timings(naive_s: float, fused_s: float, impl: st
                          clock=paced(naive_s, fused_s))  # fmt: skip
     assert choice.impl == impl and choice.requested == "auto"
     assert choice.probe is not None
-    assert choice.probe["naive_s"] == [naive_s] * PROBE_STEPS
+    # fused is timed first; naive, clearly slower after one step, gets no second
+    clearly = naive_s > CLEARLY_SLOWER * fused_s
     assert choice.probe["fused_s"] == [fused_s] * PROBE_STEPS
+    assert choice.probe["naive_s"] == [naive_s] * (1 if clearly else PROBE_STEPS)
+    assert choice.probe["fused_warmup_s"] == [fused_s] * PROBE_WARMUP
     assert choice.probe["cached"] is False and choice.probe["probe_s"] > 0
     # the verdict is cached for this machine and shape: the next run reads it, times nothing
     again = decide_impl(cfg, rt, _refuse, total=PROBE_MIN_STEPS, clock=_refuse)
@@ -107,7 +119,8 @@ def test_the_probe_times_real_steps_at_the_runs_shape() -> None:
     cfg = build_search_config(TINY).resolved()
     rt = Runtime.create("cpu", "off")
     got = probe(cfg, rt, _batches(cfg))
-    assert len(got.naive_s) == len(got.fused_s) == PROBE_STEPS and not got.errors
+    assert len(got.fused_s) == PROBE_STEPS and 1 <= len(got.naive_s) <= PROBE_STEPS
+    assert len(got.naive_warmup_s) == len(got.fused_warmup_s) == PROBE_WARMUP and not got.errors
     assert all(t > 0 for t in (*got.naive_s, *got.fused_s))
     assert got.probe_s >= sum(got.naive_s) + sum(got.fused_s)
     shape = run_shape(cfg, "off", 1)
@@ -120,7 +133,7 @@ def test_a_search_records_the_probe_and_its_seed_is_untouched(tmp_path: Path) ->
     try:
         rec = first.summary("running", None)["impl"]  # what run.json records
         assert rec["requested"] == "auto" and rec["impl"] in ("naive", "fused")
-        assert rec["probe"]["cached"] is False and len(rec["probe"]["naive_s"]) == PROBE_STEPS
+        assert rec["probe"]["cached"] is False and len(rec["probe"]["fused_s"]) == PROBE_STEPS
         weights = {k: v.clone() for k, v in first.supernet.state_dict().items()}
     finally:
         first.lock.release()
@@ -175,3 +188,24 @@ def test_under_ddp_every_rank_takes_rank_0s_verdict(tmp_path: Path) -> None:
     assert [d["impl"] for d in got] == ["fused", "fused"]
     assert got[0]["probe"] == got[1]["probe"] and got[0]["probe"]["fused_s"] == [1.0, 1.0]
     assert (tmp_path / "rank0" / "impl").is_dir() and not (tmp_path / "rank1" / "impl").exists()
+
+
+@pytest.mark.slow
+def test_the_step_bench_writes_the_verdict_a_search_reads(tmp_path: Path) -> None:
+    from archtools.bench.search import run_step_bench
+
+    extra = {"candidates": TINY["candidates"], "fusions": TINY["fusions"]}
+    res = run_step_bench(sizes=(32,), steps=1, warmup=0, threads=1,
+                         variants=(("naive", "off"), ("fused", "off")), batch=2, extra=extra)
+    assert len(res["cached"]) == 1 and Path(res["cached"][0]).is_file()
+    steps = {r["impl"]: r["steps_s"] for r in res["rows"]}
+    search = Search(build_search_config(TINY), tmp_path / "run")  # same shape, same machine
+    try:
+        got = search.impl.probe
+        assert got is not None and got["cached"] is True and got["source"] == "bench"
+        assert got["cache_file"] == res["cached"][0]
+        assert (got["naive_s"], got["fused_s"]) == (steps["naive"], steps["fused"])
+        faster = "fused" if min(steps["fused"]) < min(steps["naive"]) else "naive"
+        assert search.impl.impl == faster
+    finally:
+        search.lock.release()

@@ -93,14 +93,16 @@ def bench_budget(
 
 @bench_app.command("search")
 def bench_search(
-    out: Path = typer.Option(
-        REPORTS / "bench-search.md", "--out", "-o", help="Markdown report to write."
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Markdown report to write (default reports/bench-search.md; "
+        "reports/bench-allocator.md with --part allocator).",
     ),
     part: str = typer.Option(
         "all",
         "--part",
         help="impl: the whole search step, fused against naive, float32 and bf16 (children in "
-        "turn); discrete: the naive supernet step against discrete networks; all: both.",
+        "turn); discrete: the naive supernet step against discrete networks; all: both; "
+        "allocator: the step of each with and without glibc's allocator setting (batch 4).",
     ),
     steps: int = typer.Option(2, "--steps", help="Timed steps per configuration."),
     warmup: int = typer.Option(1, "--warmup", help="Untimed steps first (per child)."),
@@ -125,20 +127,33 @@ def bench_search(
     from archtools.bench.search import (
         parse_amps,
         parse_sizes,
+        run_allocator_bench,
         run_search_bench,
         run_step_bench,
+        write_allocator_report,
         write_search_report,
     )
     from archtools.errors import ArchtoolsError
 
-    if part not in ("impl", "discrete", "all"):
-        raise ArchtoolsError(f"--part must be impl, discrete or all, got {part!r}")
+    if part not in ("impl", "discrete", "all", "allocator"):
+        raise ArchtoolsError(f"--part must be impl, discrete, all or allocator, got {part!r}")
     if steps < 1 or warmup < 0 or repeat < 1:
         raise ArchtoolsError(
             f"--steps and --repeat must be >= 1 and --warmup >= 0, got {steps}, {repeat} and "
             f"{warmup}"
         )
     side, amps = parse_sizes(sizes), parse_amps(amp)
+    if part == "allocator":
+        alloc = run_allocator_bench(side, steps, warmup, threads)
+        report = out or REPORTS / "bench-allocator.md"
+        write_allocator_report(alloc, report)
+        cols = ["input", "impl", "without / with", "peak MiB without", "peak MiB with", "adopt"]
+        vrows = [[v["size"], v["impl"], v["ratio"], v["peak_off_mib"], v["peak_on_mib"],
+                  v["adopt"]] for v in alloc["verdicts"]]  # fmt: skip
+        summary = [("report", str(report))]
+        emit(Output(data=alloc, tables=[Table(cols, vrows)], summary=summary), fmt)
+        return
+    out = out or REPORTS / "bench-search.md"
     step, res = None, None
     if part != "discrete":
         variants = tuple((impl, a) for a in amps for impl in ("naive", "fused"))

@@ -82,8 +82,10 @@ class Probe:
         cached: whether this run read them from the cache instead of timing them.
         cache_file: the cached verdict's file (None where it could not be written).
         probe_s: wall seconds this run spent timing (0 when read from the cache).
-        warmup: untimed steps of each implementation before the timed ones.
+        warmup: untimed warm-up steps of each implementation before the timed ones.
         errors: an implementation's failure (``{"fused": "RuntimeError: ..."}``).
+        naive_warmup_s: the naive warm-up steps (timed for the record; not cached).
+        fused_warmup_s: the fused ones.
     """
 
     naive_s: tuple[float, ...]
@@ -94,6 +96,8 @@ class Probe:
     probe_s: float = 0.0
     warmup: int = PROBE_WARMUP
     errors: dict[str, str] = field(default_factory=dict)
+    naive_warmup_s: tuple[float, ...] = ()
+    fused_warmup_s: tuple[float, ...] = ()
 
     def step_s(self, impl: str) -> float | None:
         """The median timed step of ``impl`` (None where it has none)."""
@@ -117,7 +121,8 @@ class Probe:
     def as_dict(self) -> dict[str, Any]:
         """The figures as a JSON-ready dict (``run.json``'s ``impl.probe``)."""
         d = asdict(self)
-        d["naive_s"], d["fused_s"] = list(self.naive_s), list(self.fused_s)
+        for k in ("naive_s", "fused_s", "naive_warmup_s", "fused_warmup_s"):
+            d[k] = list(d[k])
         d["speedup"] = None if self.speedup is None else round(self.speedup, 4)
         return d
 
@@ -127,11 +132,11 @@ class Probe:
         for impl in ("naive", "fused"):
             t = self.step_s(impl)
             parts.append(f"{impl} {t:.3g} s/step" if t is not None else f"{impl} failed")
-        steps = f"{max(len(self.naive_s), len(self.fused_s))} timed steps each"
+        steps = f"{len(self.naive_s)} + {len(self.fused_s)} timed steps"
         if self.cached:
             origin = f"cached ({self.source}, {steps})"
         else:
-            origin = f"timed now ({steps} after {self.warmup} warm-up, {self.probe_s:.1f} s)"
+            origin = f"timed now ({steps}, {self.probe_s:.1f} s in all)"
         return f"{', '.join(parts)} at this run's shape, {origin}"
 
 

@@ -29,6 +29,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -59,6 +60,9 @@ from archtools.search.runtime import Runtime
 Batch = tuple[Tensor, Tensor, Tensor]
 """Images, target heatmaps, keypoint weights (what ``split.batch`` returns)."""
 Clock = Callable[[], float]
+CLEARLY_SLOWER = 1.5
+"""An implementation whose first timed step takes over this times the other's median gets
+no second one."""
 PROBE_MIN_STEPS = 100
 """A run of fewer steps does not time both (the probe's six steps would cost it more than
 5%): it takes a cached verdict where there is one, else naive."""
@@ -76,33 +80,48 @@ def run_shape(cfg: SearchConfig, amp: str, world: int) -> dict[str, Any]:
 
 
 def _steps(
-    cfg: SearchConfig, rt: Runtime, impl: str, batches: tuple[Batch, Batch], n: int, clock: Clock
-) -> list[float]:
-    """``n`` search steps of one implementation on the same two batches: each one's time."""
+    cfg: SearchConfig,
+    rt: Runtime,
+    impl: str,
+    batches: tuple[Batch, Batch],
+    warmup: int,
+    steps: int,
+    clock: Clock,
+    beat: float | None = None,
+) -> tuple[list[float], list[float]]:
+    """``warmup`` weights steps, then up to ``steps`` search steps of one implementation.
+
+    The timed steps stop after the first where it takes over :data:`CLEARLY_SLOWER` times
+    ``beat`` (the other implementation's median step). Returns the warm-up and the timed
+    steps' durations (by ``clock``).
+    """
     choice = choose_impl(rt.device, torch.float32, impl, cfg.activations)
     sn = Supernet(cfg.keypoints, cfg.space(), gate=cfg.gate, alpha_init=cfg.alpha_init,
                   impl=choice, activations=cfg.activations).to(rt.device)  # fmt: skip
     assert cfg.eps_start is not None and cfg.budget_gflops is not None
     sn.eps, sn.tau = cfg.eps_start, cfg.tau_start
+    budget = float(cfg.budget_gflops)
     flops = FlopsTerm(space_costs(cfg.height, cfg.width, cfg.keypoints, cfg.convention))
     weights = list(sn.weight_parameters())
     opt_w = torch.optim.AdamW(weights, lr=cfg.lr_weights, weight_decay=cfg.weight_decay)
     opt_a = torch.optim.AdamW(sn.arch_parameters(), lr=cfg.lr_arch_start)
     (x, y, vis), (xv, yv, visv) = batches
-    times = []
     sn.train()
-    for _ in range(n):
-        t0 = clock()
+
+    def weights_step() -> None:
         opt_w.zero_grad(set_to_none=True)
         with rt.autocast():
             out = sn(x)
         heatmap_loss(out, y, vis, cfg.task_loss).backward()
         nn.utils.clip_grad_norm_(weights, cfg.grad_clip)
         opt_w.step()
+
+    def search_step() -> None:
+        weights_step()
         p = sn.fusion_weights(sample=True)
         with rt.autocast():
             out = sn(xv, fusion_weights=p)
-        hinge = flops_penalty(flops(sn.candidate_weights(), p), float(cfg.budget_gflops),
+        hinge = flops_penalty(flops(sn.candidate_weights(), p), budget,
                               cfg.lambda_start, cfg.flops_unit)  # fmt: skip
         params = sn.arch_parameters()
         grads = torch.autograd.grad(heatmap_loss(out, yv, visv, cfg.task_loss) + hinge, params)
@@ -110,10 +129,21 @@ def _steps(
             prm.grad = g
         nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt_a.step()
+
+    def timed(step: Callable[[], None]) -> float:
+        t0 = clock()
+        step()
         if rt.device.type == "cuda":
             torch.cuda.synchronize(rt.device)
-        times.append(clock() - t0)
-    return times
+        return clock() - t0
+
+    warm = [timed(weights_step) for _ in range(warmup)]  # first calls: allocation, primitives
+    times: list[float] = []
+    for _ in range(steps):
+        times.append(timed(search_step))
+        if beat is not None and times[0] > CLEARLY_SLOWER * beat:
+            break
+    return warm, times
 
 
 def probe(
@@ -125,34 +155,43 @@ def probe(
     warmup: int = PROBE_WARMUP,
     steps: int = PROBE_STEPS,
 ) -> Probe:
-    """Time ``warmup`` + ``steps`` search steps of each implementation (naive, then fused).
+    """Time the search steps of each implementation, fused first, then naive.
+
+    Each gets ``warmup`` untimed weights steps (its first calls: allocation, oneDNN's
+    primitives), then ``steps`` timed weight + architecture steps; the second stops after
+    its first timed step when that is over :data:`CLEARLY_SLOWER` times the first's median
+    (a second step could not turn the verdict).
 
     Args:
         cfg: the resolved search config.
         rt: the run's device and AMP.
         batches: returns the (train, validation) batches the steps run on.
         clock: the timer (seconds; a test passes its own).
-        warmup: untimed steps of each before the timed ones.
-        steps: timed steps of each.
+        warmup: warm-up weights steps of each.
+        steps: timed search steps of each (at most).
 
     Returns:
         The :class:`~archtools.nn.backend.Probe` (not cached: :func:`decide_impl` caches).
     """
     wall = time.perf_counter()
     timed: dict[str, tuple[float, ...]] = {}
+    warm: dict[str, tuple[float, ...]] = {}
     errors: dict[str, str] = {}
     devices = [rt.device] if rt.device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):  # the run's random draws are not touched
         data = batches()
-        for impl in ("naive", "fused"):
+        beat = None
+        for impl in ("fused", "naive"):
             try:
-                got = _steps(cfg, rt, impl, data, warmup + steps, clock)
-                timed[impl] = tuple(got[warmup:])
+                w, got = _steps(cfg, rt, impl, data, warmup, steps, clock, beat)
+                warm[impl], timed[impl] = tuple(w), tuple(got)
+                beat = statistics.median(got)
             except (RuntimeError, ArchtoolsError) as exc:  # e.g. out of memory
                 errors[impl] = f"{type(exc).__name__}: {exc}".splitlines()[0][:200]
-                timed[impl] = ()
+                warm[impl] = timed[impl] = ()
     return Probe(timed["naive"], timed["fused"], "probe", False, None,
-                 round(time.perf_counter() - wall, 3), warmup, errors)  # fmt: skip
+                 round(time.perf_counter() - wall, 3), warmup, errors,
+                 warm["naive"], warm["fused"])  # fmt: skip
 
 
 def _resumed_choice(run_dir: Path) -> dict[str, Any] | None:
@@ -208,9 +247,8 @@ def decide_impl(
         if measured is None and total >= PROBE_MIN_STEPS:
             measured = probe(cfg, rt, batches, clock=clock)
             where = write_cached(machine, shape, measured)
-            measured = Probe(measured.naive_s, measured.fused_s, measured.source, False,
-                             None if where is None else str(where), measured.probe_s,
-                             measured.warmup, measured.errors)  # fmt: skip
+            cached_at = None if where is None else str(where)
+            measured = dataclasses.replace(measured, cache_file=cached_at)
     if rt.world > 1:
         got = rt.gather_objects(measured)[0]  # rank 0's verdict, on every rank
         assert isinstance(got, Probe)
