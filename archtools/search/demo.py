@@ -113,7 +113,9 @@ def run_demo(
     (one trace per preset of a network holding every candidate), when ``verify``; the space
     report ``reports/fpgnas-v1.md`` with the per-layer FLOPs tables as CSV in
     ``reports/tables``; then, when ``search``, :func:`run_demo_search` into ``runs/demo`` and
-    its report into ``reports/demo-search``. Each step says what it did through ``say``.
+    its report and a copy of its ``final_spec.json`` into ``reports/demo-search`` (the spec
+    the README's tour starts from, shipped with the repository). Each step says what it did
+    through ``say``.
 
     Raises:
         ArchtoolsFailure: the analytic tables disagree with fvcore (nothing is written).
@@ -159,4 +161,7 @@ def run_demo(
     say(f"demo search written to {run_dir} [{time.perf_counter() - t:.1f} s]")
     out = reports / "demo-search"
     write_report([run_dir], out)
-    say(f"report of the demo search written to {out}")
+    # the spec the README's tour starts from ships with the repository: the demo's own
+    final = (run_dir / "final_spec.json").read_text(encoding="utf-8")
+    atomic_write_text(out / "final_spec.json", final)
+    say(f"report of the demo search and its final_spec.json written to {out}")
