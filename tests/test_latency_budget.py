@@ -19,7 +19,7 @@ from archtools.search.latency import LatencyBudget
 from archtools.search.trainer import run_search
 from archtools.space.arch import Arch
 from archtools.space.candidates import CANDIDATE_NAMES
-from archtools.spec import load_spec
+from archtools.spec import load_spec, parse_spec
 
 HELD = ["k3_e1_g3", "k5_e6_g5", "skip"]
 TINY: dict[str, Any] = {
@@ -88,3 +88,46 @@ def test_latency_table_of_another_resolution_refused(lut: Path) -> None:
                                "latency_table": str(lut)})  # fmt: skip
     with pytest.raises(ArchtoolsError, match="32x32"):
         LatencyBudget.from_config(cfg)
+
+
+def test_count_and_sample_under_a_latency_budget(lut: Path) -> None:
+    from archtools.budget import count_under_budget, sample_specs_under_budget
+    from archtools.flops import space_costs
+
+    # one code path: a cost table given explicitly counts as the convention's own
+    fl = space_costs(32, 32, 9)
+    b = fl.min_max_flops()[0] * 3
+    assert count_under_budget(None, b, 32, 32, 9, costs=fl) == count_under_budget(None, b, 32,
+                                                                                  32, 9)
+    table = LatencyTable.load(str(lut))
+    costs = table.to_costs()
+    lo, hi = costs.min_max_flops()
+    budget = lo + (hi - lo) // 5
+    c = count_under_budget(None, budget, 32, 32, 9, costs=costs)
+    assert 0 < c.count_lower <= c.count_upper < c.space_size
+    specs = sample_specs_under_budget(4, 0, 32, 32, 9, budget, costs=costs)
+    for s in specs:
+        assert table.predict_ns(s.to_arch()) == s.meta["ns"] <= budget == s.meta["budget_ns"]
+
+
+def test_cli_count_and_sample_budget_ms(lut: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from archtools.cli.main import main
+
+    table = LatencyTable.load(str(lut))
+    lo, hi = table.to_costs().min_max_flops()
+    ms = (lo + (hi - lo) / 5) / 1e6
+    for argv in (["space", "count", "--budget-ms", str(ms), "--latency-table", str(lut), "-r",
+                  "32x32", "--format", "json"],
+                 ["sample", "--n", "2", "--budget-ms", str(ms), "--latency-table", str(lut),
+                  "-r", "32x32"]):  # fmt: skip
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 0
+    out = capsys.readouterr().out.splitlines()
+    count = json.loads("\n".join(out[:-2]))
+    assert count["unit"] == "ns" and count["budget_ms"] == ms
+    for line in out[-2:]:
+        assert table.predict_ms(parse_spec(json.loads(line)).to_arch()) <= ms
+    with pytest.raises(SystemExit) as exc:
+        main(["space", "count", "--budget-ms", "1", "-r", "32x32"])
+    assert exc.value.code == 2 and "--latency-table" in capsys.readouterr().err

@@ -22,7 +22,7 @@ from archtools.budget._certified import direct_chain, tilted_fft_chain
 from archtools.budget.sums import PILOT_BINS, SpaceSums, ceil_div, saddle_theta, space_sums
 from archtools.errors import ArchtoolsError
 from archtools.flops.conventions import DEFAULT_CONVENTION
-from archtools.flops.tables import DEFAULT_KEYPOINTS
+from archtools.flops.tables import DEFAULT_KEYPOINTS, SpaceCosts
 from archtools.space.candidates import FUSION_NAMES
 from archtools.space.macro import NUM_LAYERS
 from archtools.space.searchspace import SearchSpace
@@ -181,6 +181,7 @@ def count_under_budget(
     rel_width: float = 1e-3,
     convention: str = DEFAULT_CONVENTION,
     method: str = "auto",
+    costs: SpaceCosts | None = None,
 ) -> BudgetCount:
     """A guaranteed bracket on the number of architectures with ``min_flops <= F <= budget``.
 
@@ -195,6 +196,8 @@ def count_under_budget(
         convention: FLOPs convention.
         method: ``auto`` (exact when small, else direct pilot then tilted FFT), or force
             ``exact``, ``direct`` or ``fft`` (for tests and benchmarks).
+        costs: a cost table to count over instead (e.g. a latency table's, in ns: then the
+            budget and ``min_flops`` are in ns too).
 
     Returns:
         The :class:`BudgetCount`.
@@ -209,7 +212,7 @@ def count_under_budget(
     budget = math.floor(budget_flops)
     lo_f = None if min_flops is None else math.ceil(min_flops)
     sp = SearchSpace.full() if space is None else space
-    ss = space_sums(sp, height, width, keypoints, convention)
+    ss = space_sums(sp, height, width, keypoints, convention, costs)
     lo_u, hi_u = ss.layers_range()
     full = math.prod(ss.radix(i) for i in range(NUM_LAYERS))
     windows = _windows(ss, budget, lo_f)

@@ -30,7 +30,7 @@ import numpy as np
 from archtools.budget.sums import PILOT_BINS, ceil_div, saddle_theta, space_sums, subset_masks
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
 from archtools.flops.conventions import DEFAULT_CONVENTION
-from archtools.flops.tables import DEFAULT_KEYPOINTS
+from archtools.flops.tables import DEFAULT_KEYPOINTS, SpaceCosts
 from archtools.space.arch import Arch
 from archtools.space.candidates import FULL_MASK
 from archtools.space.macro import NUM_LAYERS
@@ -92,12 +92,13 @@ class BudgetSampler:
         min_flops: int | float | None = None,
         convention: str = DEFAULT_CONVENTION,
         exact_layer: int | None = None,
+        costs: SpaceCosts | None = None,
     ) -> None:
         sp = SearchSpace.full() if space is None else space
         self.space = sp
         self.budget = math.floor(budget_flops)
         self.min_flops = None if min_flops is None else math.ceil(min_flops)
-        self.sums = ss = space_sums(sp, height, width, keypoints, convention)
+        self.sums = ss = space_sums(sp, height, width, keypoints, convention, costs)
         tmin, tmax = ss.total_range()
         lo = tmin if self.min_flops is None else max(tmin, self.min_flops)
         if self.budget < lo or lo > tmax:
@@ -320,20 +321,25 @@ def sample_specs_under_budget(
     budget_flops: float,
     min_flops: float | None = None,
     convention: str = DEFAULT_CONVENTION,
+    costs: SpaceCosts | None = None,
 ) -> list[ArchSpec]:
     """``n`` specs drawn uniformly among the architectures of fpgnas-v1 within a FLOPs budget.
 
     Like :func:`archtools.spec.sample_specs`, sample ``i`` depends only on ``(seed, i)``: it is
     the first architecture the budget sampler accepts from ``numpy.random.default_rng([seed, i])``.
     Each spec's ``meta`` records the sampler, seed, index, budget and its exact FLOPs.
+    With ``costs`` (a latency table's, in ns) the budget and the recorded cost are in ns
+    (``meta["unit"]``).
     """
     from archtools.spec import SAMPLE_NAME_FORMAT, ArchSpec  # pydantic: only when specs are made
 
     if n < 0 or seed < 0:
         raise ArchtoolsError(f"n and seed must be >= 0, got {n}, {seed}")
     sampler = BudgetSampler(
-        None, budget_flops, height, width, keypoints, min_flops, convention=convention
-    )
+        None, budget_flops, height, width, keypoints, min_flops, convention=convention,
+        costs=costs,
+    )  # fmt: skip
+    unit = getattr(costs, "unit", "flops")
     out = []
     for i in range(n):
         s = sampler.sample(1, np.random.default_rng([seed, i]))
@@ -345,6 +351,9 @@ def sample_specs_under_budget(
             "budget_flops": int(budget_flops),
             "flops": int(s.flops[0]),
         }
+        if unit != "flops":  # a latency table: the same sums, in its unit
+            meta = {**{k: v for k, v in meta.items() if "flops" not in k}, "unit": unit,
+                    f"budget_{unit}": int(budget_flops), unit: int(s.flops[0])}  # fmt: skip
         if min_flops is not None:
             meta["min_flops"] = int(min_flops)
         name = SAMPLE_NAME_FORMAT.format(index=i)

@@ -201,7 +201,27 @@ class SpaceSums:
 def _space_sums(
     space: SearchSpace, height: int, width: int, keypoints: int, convention: str
 ) -> SpaceSums:
-    costs = space_costs(height, width, keypoints, convention)
+    return sums_of(space, space_costs(height, width, keypoints, convention))
+
+
+_BY_TABLE: dict[tuple[SearchSpace, int], tuple[SpaceCosts, SpaceSums]] = {}
+
+
+def sums_of(space: SearchSpace, costs: SpaceCosts) -> SpaceSums:
+    """The exact subset sums of ``space`` over any cost table (FLOPs, or a latency table's ns).
+
+    The last table given is kept (by identity), so repeated calls on one table are cheap.
+    """
+    hit = _BY_TABLE.get((space, id(costs)))
+    if hit is not None and hit[0] is costs:
+        return hit[1]
+    ss = _sums_of(space, costs)
+    _BY_TABLE.clear()
+    _BY_TABLE[(space, id(costs))] = (costs, ss)
+    return ss
+
+
+def _sums_of(space: SearchSpace, costs: SpaceCosts) -> SpaceSums:
     flops = [
         int(costs.candidate_flops[i, j])
         for i in range(NUM_LAYERS)
@@ -227,14 +247,19 @@ def space_sums(
     width: int,
     keypoints: int = DEFAULT_KEYPOINTS,
     convention: str = DEFAULT_CONVENTION,
+    costs: SpaceCosts | None = None,
 ) -> SpaceSums:
     """The exact subset sums of ``space`` (default: the full space) at ``height`` x ``width``.
 
     Cached (a few entries: the full space takes 16 x 2**19 int64 = 64 MiB); arrays read-only.
+    ``costs`` (e.g. a latency table's :class:`~archtools.flops.latency_table.LatencyCosts`)
+    replaces the FLOPs table of the resolution and convention.
     """
     from archtools.flops.conventions import get_convention
 
     sp = SearchSpace.full() if space is None else space
+    if costs is not None:
+        return sums_of(sp, costs)
     return _space_sums(sp, height, width, keypoints, get_convention(convention).name)
 
 

@@ -12,6 +12,7 @@ Example:
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -26,6 +27,9 @@ from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
 from archtools.flops.conventions import GFLOP
 
+if TYPE_CHECKING:
+    from archtools.flops import SpaceCosts
+
 app = typer.Typer()
 """The budget commands of the ``space`` group."""
 
@@ -37,9 +41,37 @@ def to_flops(value: float, where: str) -> int:
     return round(value * GFLOP)
 
 
+def latency_costs(
+    budget_ms: float | None, table: Path | None, h: int, w: int, k: int
+) -> SpaceCosts | None:
+    """The latency table's cost table for ``--budget-ms`` (None without it), checked here."""
+    if budget_ms is None and table is None:
+        return None
+    if budget_ms is None or table is None:
+        raise ArchtoolsError("--budget-ms and --latency-table go together",
+                             where="--budget-ms" if budget_ms is None else "--latency-table")
+    if not budget_ms > 0:
+        raise ArchtoolsError(f"must be > 0 ms, got {budget_ms}", where="--budget-ms")
+    from archtools.flops.latency_table import LatencyTable
+    from archtools.flops.machine import machine_info
+
+    lut = LatencyTable.load(str(table))
+    lut.check_resolution(h, w, k)
+    lut.check_machine(machine_info(lut.backend, lut.threads))
+    return lut.to_costs()
+
+
 @app.command("count")
 def count(
-    budget_gflops: float = typer.Option(..., "--budget-gflops", "-b", help="Budget (inclusive)."),
+    budget_gflops: float | None = typer.Option(
+        None, "--budget-gflops", "-b", help="Budget (inclusive)."
+    ),
+    budget_ms: float | None = typer.Option(
+        None, "--budget-ms", help="Instead, a latency budget in ms (with --latency-table)."
+    ),
+    latency_table: Path | None = typer.Option(
+        None, "--latency-table", help="Latency table (archtools latency table) for --budget-ms."
+    ),
     min_gflops: float | None = typer.Option(None, "--min-gflops", help="Lower end (inclusive)."),
     preset: str = typer.Option("linemod", "--preset", help=PRESET_HELP),
     resolution: str | None = typer.Option(None, "--resolution", "-r", help=RESOLUTION_HELP),
@@ -52,6 +84,26 @@ def count(
     from archtools.budget.report import count_summary, count_table
 
     h, w, k = resolve_resolution(resolution, preset)
+    if budget_ms is not None or latency_table is not None:
+        if budget_gflops is not None or min_gflops is not None:
+            raise ArchtoolsError("give --budget-gflops or --budget-ms, not both",
+                                 where="--budget-ms")  # fmt: skip
+        costs = latency_costs(budget_ms, latency_table, h, w, k)
+        assert budget_ms is not None
+        c = count_under_budget(None, round(budget_ms * 1e6), h, w, k, rel_width=rel_width,
+                               costs=costs)  # fmt: skip
+        cols, rows = count_table(c)
+        summary = [("window", f"latency <= {budget_ms:g} ms (table {latency_table})"),
+                   *count_summary(c, h, w, k)[1:-1],
+                   ("relative width", f"{c.relative_width:.2e} ({c.method}, bins of "
+                                      f"{c.bin_flops} ns)")]  # fmt: skip
+        data = {**c.as_dict(), "unit": "ns", "budget_ms": budget_ms,
+                "latency_table": str(latency_table)}  # fmt: skip
+        emit(Output(data=data, tables=[Table(cols, rows)], summary=summary), fmt)
+        return
+    if budget_gflops is None:
+        raise ArchtoolsError("give --budget-gflops (or --budget-ms with --latency-table)",
+                             where="--budget-gflops")  # fmt: skip
     budget = to_flops(budget_gflops, "--budget-gflops")
     low = None if min_gflops is None else to_flops(min_gflops, "--min-gflops")
     if low is not None and low > budget:

@@ -145,6 +145,13 @@ def sample(
         help="With --budget-gflops: only architectures of at least this many GFLOPs (inclusive).",
     ),
     convention: str = CONVENTION_OPTION,
+    budget_ms: float | None = typer.Option(
+        None, "--budget-ms", help="Instead, draw among those within a latency budget in ms "
+        "(with --latency-table).",
+    ),
+    latency_table: Path | None = typer.Option(
+        None, "--latency-table", help="Latency table (archtools latency table) for --budget-ms."
+    ),
 ) -> None:
     """Draw N uniformly random architectures of fpgnas-v1 as specs."""
     if n < 1:
@@ -152,7 +159,17 @@ def sample(
     if seed < 0:
         raise ArchtoolsError(f"must be >= 0, got {seed}", where="--seed")
     h, w, k = _shape(resolution, preset, keypoints)
-    if budget_gflops is None:
+    if budget_ms is not None or latency_table is not None:
+        from archtools.budget import sample_specs_under_budget
+        from archtools.cli.commands_budget import latency_costs
+
+        if budget_gflops is not None or min_gflops is not None:
+            raise ArchtoolsError("give --budget-gflops or --budget-ms, not both",
+                                 where="--budget-ms")  # fmt: skip
+        costs = latency_costs(budget_ms, latency_table, h, w, k)
+        assert budget_ms is not None
+        specs = sample_specs_under_budget(n, seed, h, w, k, round(budget_ms * 1e6), costs=costs)
+    elif budget_gflops is None:
         if min_gflops is not None:
             raise ArchtoolsError("needs --budget-gflops (the upper end)", where="--min-gflops")
         specs = sample_specs(n, seed, h, w, k)
