@@ -35,9 +35,10 @@ from archtools.study.launch import (
     read_record,
     run_dir,
     study_status,
+    update_record,
 )
 from archtools.study.runner import finished_rows
-from archtools.study.slurm import SlurmLauncher
+from archtools.study.slurm import SlurmLauncher, StudyJob
 
 SEARCH_STEPS = 8
 TINY: dict[str, Any] = {
@@ -204,6 +205,37 @@ def test_the_sbatch_script_has_the_resources_the_array_and_the_setup(
     assert again["submitted"] == [] and len(again["busy"]) == n and len(jobs(state)) == 1
 
 
+@pytest.mark.parametrize(
+    ("raw", "state"),
+    [
+        ("RUNNING", "running"),
+        ("REQUEUED", "pending"),
+        ("TIMEOUT", "failed"),
+        ("CANCELLED by 1000", "failed"),
+        ("NODE_FAIL", "failed"),
+        ("COMPLETED", "failed"),  # ended, but no result.json
+    ],
+)
+def test_the_sacct_states_map_to_run_states(
+    tmp_path: Path,
+    fake: tuple[Path, dict[str, str]],
+    capsys: pytest.CaptureFixture[str],
+    raw: str,
+    state: str,
+) -> None:
+    fake_state, _ = fake
+    cfg_path = _write(tmp_path)
+    code, out, _ = _cli(["study", str(cfg_path), "--backend", "slurm", "-f", "json"], capsys)
+    first = json.loads(out)["submitted"][0]["job_id"]
+    set_state(fake_state, first, raw)
+    code, out, _ = _cli(["study", str(cfg_path), "--status", "-f", "json"], capsys)
+    assert code == 0
+    runs = json.loads(out)["runs"]
+    assert (runs[0]["state"], runs[0]["job_id"]) == (state, first)
+    assert raw in runs[0]["detail"]
+    assert {r["state"] for r in runs[1:]} == {"pending"}
+
+
 # -- the study through the fake SLURM -----------------------------------------------------------
 def test_the_fake_cluster_runs_the_study_and_status_collect_work_midway(
     tmp_path: Path,
@@ -248,24 +280,31 @@ def test_the_fake_cluster_runs_the_study_and_status_collect_work_midway(
 
 
 # -- submitit's local executor: the study, one run preempted and requeued ----------------------
+PREEMPT = {0: signal.SIGUSR2, 3: signal.SIGTERM}
+"""Runs (plan index) preempted mid-search: USR2 (Slurm, before the time limit), SIGTERM (a
+preemption)."""
+
+
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
-    """The study through submitit's local executor; its first run gets USR2 mid-search."""
+    """The study through submitit's local executor; two of its runs are signalled mid-search."""
     d = tmp_path_factory.mktemp("executor")
     cfg = load_study_config(_write(d))
     cluster = cfg.cluster or ClusterSettings.model_validate({})
     launched = launch_study(cfg, d, SlurmLauncher(cluster, executor="local"))
-    target = cfg.plan()[0]
-    seen: dict[str, Any] = {"launched": launched}
+    plan = cfg.plan()
+    seen: dict[str, Any] = {"launched": launched, "signalled": {}}
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
         statuses = study_status(cfg, d)
-        mine = statuses[0]
-        pid = read_record(run_dir(d, target) / JOB_NAME).get("pid")
-        if "signalled" not in seen and mine.state == "running" and (mine.step or 0) >= 2 and pid:
+        for i, sig in PREEMPT.items():
+            mine = statuses[i]
+            pid = read_record(run_dir(d, plan[i]) / JOB_NAME).get("pid")
+            if i in seen["signalled"] or mine.state != "running" or (mine.step or 0) < 2:
+                continue
             assert mine.stage == "search" and mine.step < SEARCH_STEPS, "too late to preempt"
-            os.kill(int(pid), signal.SIGUSR2)
-            seen["signalled"] = mine
+            os.kill(int(pid), sig)
+            seen["signalled"][i] = mine  # what --status said when the signal went
         if all(s.state in ("done", "failed") for s in statuses):
             seen["final"] = statuses
             break
@@ -283,13 +322,14 @@ def test_the_local_executor_gives_the_local_backends_rows(
     assert _rows(d).equals(_rows(local))
 
 
+@pytest.mark.parametrize("index", sorted(PREEMPT))
 def test_a_preempted_run_is_requeued_and_resumes_every_step_once(
-    executed: tuple[Path, dict[str, Any]], local: Path
+    executed: tuple[Path, dict[str, Any]], local: Path, index: int
 ) -> None:
     d, seen = executed
     cfg = load_study_config(d / "study.yaml")
-    target = run_dir(d, cfg.plan()[0])
-    signalled = seen["signalled"]  # what --status said when the signal went
+    target = run_dir(d, cfg.plan()[index])
+    signalled = seen["signalled"][index]
     assert signalled.state == "running" and signalled.job_id and signalled.step >= 2
     job = read_record(target / JOB_NAME)
     assert job["requeues"] == 1 and job["state"] == "done"
@@ -298,12 +338,27 @@ def test_a_preempted_run_is_requeued_and_resumes_every_step_once(
     assert signalled.step <= stopped_at < SEARCH_STEPS
     assert _steps(target / "search" / "scalars.csv") == list(range(1, SEARCH_STEPS + 1))
     assert _steps(target / "train" / "scalars.csv") == [1, 2]
-    assert "preempted" in Path(job["stderr"]).read_text()
-    assert seen["final"][0].requeues == 1
+    assert "Requeued job" in Path(job["stdout"]).read_text()
+    assert seen["final"][index].requeues == 1
     # the resumed search is the very search that was never stopped
     twin = local / "runs" / target.name / "search"
     for name in ("scalars.csv", "gates.csv", "final_spec.json"):
         assert (target / "search" / name).read_bytes() == (twin / name).read_bytes(), name
+
+
+def test_requeues_stop_at_max_requeues(tmp_path: Path) -> None:
+    cfg = load_study_config(_write(tmp_path))
+    run = cfg.plan()[0]
+    job = StudyJob(cfg.model_dump_json(), str(tmp_path), max_requeues=1)
+    record = run_dir(tmp_path, run) / JOB_NAME
+    update_record(record, job_id="7_0", state="running", requeues=0)
+    again = job.checkpoint(run)  # the first stop: requeued, the same run handed back
+    assert again is not None and again.function is job and again.args == (run,)
+    assert read_record(record)["requeues"] == 1
+    assert study_status(cfg, tmp_path)[0].state == "pending"
+    assert job.checkpoint(run) is None  # the second: no requeue left
+    (status,) = study_status(cfg, tmp_path)[:1]
+    assert status.state == "failed" and "max_requeues 1" in status.detail
 
 
 # -- submitit's debug executor: --wait, finished runs not submitted again ----------------------
