@@ -128,6 +128,7 @@ def test_discretize_run_reproduces_the_final_spec(runs: tuple[Path, Path]) -> No
         r = _ok(["discretize", str(run), "--format", "json"])
         got = json.loads(r.stdout)
         assert parse_spec(got).compact_id() == final.compact_id(), run.name
+        assert got["name"] == final.name and got["fusion"] == final.fusion
         assert got["meta"]["fit"] == final.meta["fit"]  # the same numbers, the same decision
         r = _ok(["discretize", str(run)])
         assert FINAL_SELECTION_NAME in r.stdout

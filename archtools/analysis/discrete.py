@@ -41,7 +41,7 @@ from archtools.space.selection import (
     mask_ints,
     select,
 )
-from archtools.spec import ArchSpec
+from archtools.spec import ArchSpec, load_spec
 
 __all__ = [
     "DEFAULT_THRESHOLD",
@@ -174,7 +174,7 @@ def discretize_final(
     Args:
         trace: the run's trace (its resolution, K and provenance).
         inputs: the final selection's inputs.
-        name: the spec's name (default: ``<run>-final``).
+        name: the spec's name (default: ``final_spec.json``'s, else ``<run>-final``).
 
     Returns:
         The fitted spec; ``meta`` as :func:`discretize`'s, with ``fit`` beside it.
@@ -191,8 +191,13 @@ def discretize_final(
         "step": inputs.step,
         "threshold": inputs.threshold if inputs.selection == "threshold" else None,
         "mode": inputs.selection,
-        "mode_reason": f"the run's final selection ({FINAL_SELECTION_NAME}: the weights after "
-        f"step {inputs.step}'s architecture update, the trainer's rule)",
+        "mode_reason": "the trainer's rule: "
+        + (
+            "weight >= threshold, an empty layer keeps its largest"
+            if inputs.selection == "threshold"
+            else "argmax per layer"
+        ),
+        "source": FINAL_SELECTION_NAME,
         "gate": trace.gate,
         "fusion_probabilities": [round(float(p), 6) for p in inputs.fusion_probs],
         "budget_gflops": inputs.budget_gflops,
@@ -204,9 +209,12 @@ def discretize_final(
     }
     if made.fit is not None:
         meta["fit"] = fit_summary(made.expected_gflops, made.fit)
+    if name is None:  # the trainer's spec's name, when it is there
+        final = info.final_spec_path
+        name = load_spec(final).name if final is not None else f"{trace.name}-final"
     return ArchSpec.from_arch(
         made.arch,
-        name=name or f"{trace.name}-final",
+        name=name,
         height=info.height,
         width=info.width,
         keypoints=info.keypoints,
