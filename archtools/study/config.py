@@ -5,7 +5,7 @@ A YAML or JSON mapping:
 .. code-block:: yaml
 
     name: study-synthetic
-    gates: [polarized, softmax, sigmoid]
+    gates: [polarized, softmax, sigmoid, random]   # random: drawn uniformly under the budget
     budgets_gflops: [0.03]        # or budget_fractions: [0.4] (share of the held supernet)
     seeds: [0, 1, 2]
     common: {resolution: 64x64, batch_size: 2, train_size: 48, val_size: 24}
@@ -113,7 +113,7 @@ class StudyConfig(BaseModel):
     def _gates(cls, v: list[str]) -> list[str]:
         if not v:
             raise ValueError("give at least one gate")
-        return [gate_name(g) for g in v]
+        return [g if g == "random" else gate_name(g) for g in v]
 
     @field_validator("seeds")
     @classmethod
@@ -145,7 +145,9 @@ class StudyConfig(BaseModel):
 
     def search_settings(self, run: RunPlan) -> dict[str, Any]:
         """The search config mapping of a run."""
-        out: dict[str, Any] = {**self.common, **self.search, "gate": run.gate, "seed": run.seed}
+        out: dict[str, Any] = {**self.common, **self.search, "seed": run.seed}
+        if run.gate != "random":  # the random arm searches nothing: its space and budget only
+            out["gate"] = run.gate
         out["progress"] = False
         if run.budget_gflops is not None:
             out["budget_gflops"] = run.budget_gflops

@@ -363,8 +363,10 @@ def collect(cfg: StudyConfig, study_dir: str | Path) -> tuple[list[dict[str, Any
         ArchtoolsError: no run has finished yet.
     """
     from archtools.study.report import write_report
+    from archtools.study.runner import write_baselines
 
     rows = finished_rows(cfg, study_dir)
+    write_baselines(cfg, rows, study_dir)  # the centre guess and the untrained networks
     return rows, write_report(rows, study_dir, cfg.name)
 
 

@@ -12,10 +12,20 @@ final spec meets the budget exactly (:func:`archtools.budget.fit.fit_to_budget`)
 records the expected, thresholded and fitted FLOPs, and ``meets_budget`` is recomputed here with
 :func:`archtools.flops.arch_cost`.
 
-Evaluation (:func:`archtools.pose.evaluate.evaluate`): on the synthetic scenes that follow the
-train and validation ones (``eval.n`` of them), or on ``eval.data`` with its layout: the mean
-keypoint error in pixels and the ADD(-S) accuracy at ``eval.threshold`` x diameter, and with
-SPEED+ data the SPEED+ score (``e_pose``).
+The arm ``random`` (a gate name of the config like the others) is the standard control of a
+NAS comparison: instead of a search, one architecture drawn exactly uniformly among those of
+the run's space (the search config's ``candidates``/``fusions``) that meet the run's budget
+(:class:`archtools.budget.sampler.BudgetSampler`, seeded by the run's seed), written to
+``random/final_spec.json``, then trained and evaluated exactly like the searched ones.
+
+Evaluation (:func:`archtools.pose.evaluate.evaluate`): on ``eval.n`` synthetic scenes of the
+test range (:data:`archtools.data.synthetic.SCENE_RANGES`: scenes no training or validation
+draws), or on ``eval.data`` with its layout: the mean keypoint error in pixels and the ADD(-S)
+accuracy at ``eval.threshold`` x diameter, and with SPEED+ data the SPEED+ score (``e_pose``).
+Each row also scores the run's architecture untrained (its seeded initialisation,
+``untrained_px``, ``untrained_add_s``). The study's baselines, written to ``baselines.json``
+(:func:`write_baselines`): every keypoint predicted at the image centre, and the mean of the
+untrained scores.
 """
 
 from __future__ import annotations
@@ -38,6 +48,11 @@ from archtools.study.config import RunPlan, StudyConfig
 
 RESULT_NAME = "result.json"
 RUNS_DIR = "runs"
+BASELINES_NAME = "baselines.json"
+RANDOM_ARM = "random"
+"""The arm of architectures drawn uniformly under the budget (no search)."""
+RANDOM_DIR = "random"
+_RANDOM_SALT = 0x52414E44
 
 
 def _status(run_dir: Path) -> str | None:
@@ -81,20 +96,53 @@ def _train(cfg: StudyConfig, run: RunPlan, spec: ArchSpec, out: Path) -> dict[st
     return dict(json.loads((out / "run.json").read_text()))
 
 
+def _random_spec(cfg: StudyConfig, run: RunPlan, out: Path) -> tuple[ArchSpec, dict[str, Any]]:
+    """The random arm's architecture: drawn uniformly under the run's budget (module docstring)."""
+    import numpy as np
+
+    from archtools.budget.sampler import BudgetSampler
+    from archtools.search import build_search_config
+    from archtools.space import Arch
+    from archtools.spec import save_spec
+
+    path = out / "final_spec.json"
+    scfg = build_search_config(cfg.search_settings(run), source="study random").resolved()
+    budget = float(scfg.budget_gflops)
+    if not path.is_file():
+        sampler = BudgetSampler(
+            scfg.space(), int(np.floor(budget * GFLOP)), scfg.height, scfg.width,
+            scfg.keypoints, convention=scfg.convention,
+        )  # fmt: skip
+        got = sampler.sample(1, rng=np.random.default_rng([run.seed, _RANDOM_SALT]))
+        arch = Arch(tuple(int(m) for m in got.masks[0]), int(got.fusions[0]))
+        meta = {"arm": RANDOM_ARM, "budget_gflops": budget, "seed": run.seed,
+                "sampler": "uniform under the budget (archtools.budget.sampler.BudgetSampler)"}
+        spec = ArchSpec.from_arch(arch, name=run.run_id, height=scfg.height, width=scfg.width,
+                                  keypoints=scfg.keypoints, meta=meta)  # fmt: skip
+        out.mkdir(parents=True, exist_ok=True)
+        save_spec(spec, path)
+    return load_spec(path), {"budget_gflops": budget, "final": {}, "steps_done": 0}
+
+
+def study_test_scenes(cfg: StudyConfig, height: int, width: int, keypoints: int) -> Any:
+    """The synthetic test scenes of a study: ``eval.n`` scenes of the test range."""
+    from archtools.data.synthetic import SCENE_RANGES, SyntheticDataset
+    from archtools.search.config import build_search_config
+
+    if cfg.eval.n is None:
+        raise ArchtoolsError("eval.n: give the number of synthetic test scenes")
+    base = build_search_config({**cfg.common, **cfg.search})
+    return SyntheticDataset(
+        cfg.eval.n, height, width, keypoints, base.data_seed, SCENE_RANGES["test"]
+    )
+
+
 def _test_samples(cfg: StudyConfig, spec: ArchSpec) -> Any:
-    """The evaluation samples: synthetic scenes after train + validation, or ``eval.data``."""
+    """The evaluation samples: synthetic scenes of the test range, or ``eval.data``."""
     h, w, k = spec.input.height, spec.input.width, spec.keypoints
     ev = cfg.eval
     if ev.data is None:
-        from archtools.data.synthetic import SyntheticDataset
-        from archtools.search.config import build_search_config
-
-        if ev.n is None:
-            raise ArchtoolsError("eval.n: give the number of synthetic test scenes")
-        base = build_search_config({**cfg.common, **cfg.search})
-        first = base.train_size + base.val_size
-        ds = SyntheticDataset(first + ev.n, h, w, k, base.data_seed)
-        return [ds.sample(first + i) for i in range(ev.n)]
+        return list(study_test_scenes(cfg, h, w, k))
     from archtools.data.layouts import open_layout
 
     return open_layout(
@@ -102,14 +150,17 @@ def _test_samples(cfg: StudyConfig, spec: ArchSpec) -> Any:
     )
 
 
-def _evaluate(cfg: StudyConfig, spec: ArchSpec, model: Path) -> dict[str, Any]:
+def _evaluate(
+    cfg: StudyConfig, spec: ArchSpec, model: Path | None, samples: Any, seed: int = 0
+) -> dict[str, Any]:
+    """Scores of the trained network (``model``), or of its seeded initialisation (None)."""
     from archtools.pose.evaluate import evaluate
     from archtools.pose.model import heatmap_fn, load_network
 
-    net, info = load_network(spec, model, device="cpu")
+    net, info = load_network(spec, model, device="cpu", seed=seed)
     result = evaluate(
         heatmap_fn(net, "cpu"),
-        _test_samples(cfg, spec),
+        samples,
         batch_size=cfg.eval.batch_size,
         kind=info["outputs"] or "logits",
         threshold=cfg.eval.threshold,
@@ -125,11 +176,16 @@ def run_one(cfg: StudyConfig, run: RunPlan, study_dir: str | Path) -> dict[str, 
         return dict(json.loads(done.read_text()))
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    spec, search = _search(cfg, run, d / "search")
+    if run.gate == RANDOM_ARM:
+        spec, search = _random_spec(cfg, run, d / RANDOM_DIR)
+    else:
+        spec, search = _search(cfg, run, d / "search")
     t1 = time.perf_counter()
     train = _train(cfg, run, spec, d / "train")
     t2 = time.perf_counter()
-    metrics = _evaluate(cfg, spec, d / "train" / "model.pt")
+    samples = _test_samples(cfg, spec)
+    metrics = _evaluate(cfg, spec, d / "train" / "model.pt", samples)
+    untrained = _evaluate(cfg, spec, None, samples, seed=run.seed)
     t3 = time.perf_counter()
     h, w, k = spec.input.height, spec.input.width, spec.keypoints
     cost = arch_cost(spec.to_arch(), h, w, k)
@@ -140,7 +196,8 @@ def run_one(cfg: StudyConfig, run: RunPlan, study_dir: str | Path) -> dict[str, 
         "gate": run.gate,
         "budget_gflops": budget,
         "seed": run.seed,
-        "expected_gflops": search["final"]["flops_expected_gflops"],
+        "arm": "search" if run.gate != RANDOM_ARM else RANDOM_ARM,
+        "expected_gflops": search["final"].get("flops_expected_gflops"),
         "thresholded_gflops": fit.get("thresholded_gflops"),
         "fitted_gflops": cost.total_flops / GFLOP,
         "fitted_flops": cost.total_flops,
@@ -156,7 +213,11 @@ def run_one(cfg: StudyConfig, run: RunPlan, study_dir: str | Path) -> dict[str, 
         "keypoint_error_px": metrics.get("keypoint_error_px"),
         "add_s_accuracy": metrics.get("add_s_accuracy"),
         "speed_score": metrics.get("e_pose"),
+        "untrained_px": untrained.get("keypoint_error_px"),
+        "untrained_add_s": untrained.get("add_s_accuracy"),
         "loss_val": train.get("loss_val", train.get("final", {}).get("loss_val")),
+        "val_kp_err_px": (train.get("best") or train.get("scores") or {}).get("kp_err_px"),
+        "train_steps": train.get("steps_done"),
         "search_s": round(t1 - t0, 2),
         "train_s": round(t2 - t1, 2),
         "eval_s": round(t3 - t2, 2),
@@ -215,6 +276,58 @@ def run_study(
                 if on_done is not None:
                     on_done(rows[run.run_id])
     return [rows[r.run_id] for r in plan]
+
+
+def centre_guess(samples: Any, threshold: float) -> dict[str, Any]:
+    """Scores of predicting every keypoint at the image centre (the floor any network must beat).
+
+    Example:
+        >>> from archtools.data.synthetic import SyntheticDataset
+        >>> s = centre_guess(list(SyntheticDataset(4, 64, 64)), 0.1)
+        >>> s["keypoint_error_px"] > 5, s["add_s_accuracy"]
+        (True, 0.0)
+    """
+    import numpy as np
+
+    from archtools.pose.evaluate import evaluate_keypoints
+
+    guess = []
+    for smp in samples:
+        centre = np.array([(smp.width - 1) / 2.0, (smp.height - 1) / 2.0])
+        kp = np.tile(centre, (len(smp.keypoints_2d), 1))
+        guess.append(kp if smp.crop is None else smp.crop.to_original(kp))
+    return dict(evaluate_keypoints(samples, guess, threshold=threshold).summary())
+
+
+def write_baselines(
+    cfg: StudyConfig, rows: list[dict[str, Any]], study_dir: str | Path
+) -> dict[str, Any]:
+    """``baselines.json``: the centre guess on the study's test samples and the untrained
+    networks' mean scores (over the rows that have them); returns it."""
+    import numpy as np
+
+    if not rows:
+        raise ArchtoolsError("no finished runs to take the baselines from")
+    spec = load_spec(Path(study_dir) / RUNS_DIR / str(rows[0]["run"]) / _spec_file(rows[0]))
+    samples = _test_samples(cfg, spec)
+    centre = centre_guess(samples, cfg.eval.threshold)
+    px = [float(r["untrained_px"]) for r in rows if r.get("untrained_px") is not None]
+    add = [float(r["untrained_add_s"]) for r in rows if r.get("untrained_add_s") is not None]
+    out = {
+        "centre_px": centre["keypoint_error_px"],
+        "centre_add_s": centre["add_s_accuracy"],
+        "untrained_px": float(np.mean(px)) if px else None,
+        "untrained_add_s": float(np.mean(add)) if add else None,
+        "n": len(samples),
+        "untrained_runs": len(px),
+    }
+    atomic_write_text(Path(study_dir) / BASELINES_NAME, json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def _spec_file(row: dict[str, Any]) -> str:
+    sub = RANDOM_DIR if row.get("gate") == RANDOM_ARM else "search"
+    return f"{sub}/final_spec.json"
 
 
 def finished_rows(cfg: StudyConfig, study_dir: str | Path) -> list[dict[str, Any]]:
