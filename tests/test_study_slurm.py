@@ -16,6 +16,8 @@ import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -398,3 +400,32 @@ def test_a_run_asking_for_two_gpus_runs_one_ddp_rank_per_task(tmp_path: Path) ->
     # rank 0 alone wrote the logs: one row per step
     assert _steps(d / "search" / "scalars.csv") == list(range(1, SEARCH_STEPS + 1))
     assert [s.state for s in study_status(cfg, tmp_path)] == ["done"]
+
+
+@pytest.mark.slow
+def test_a_stop_asked_for_between_loops_stops_the_next_loop(tmp_path: Path) -> None:
+    # USR2 before any loop listens (as between the search and the training): the next loop
+    # stops after its first step with a checkpoint, instead of running into the time limit
+    child = f"""
+import signal, sys
+from archtools.search import build_search_config, run_search
+from archtools.search.loop import RunStopped
+from archtools.study import slurm
+signal.signal(signal.SIGTERM, slurm._stop_the_loop)
+signal.signal(signal.SIGUSR2, slurm._stop_the_loop)
+signal.raise_signal(signal.SIGUSR2)
+cfg = build_search_config({{**{TINY["common"]!r}, **{TINY["search"]!r}, "progress": False}})
+try:
+    run_search(cfg, {str(tmp_path / "run")!r})
+except RunStopped as exc:
+    print("stopped:", exc)
+    sys.exit(3)
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", child], capture_output=True, text=True, timeout=WAIT_S
+    )
+    assert proc.returncode == 3 and "stopped by SIGTERM" in proc.stdout, proc.stderr[-2000:]
+    steps = _steps(tmp_path / "run" / "scalars.csv")
+    assert steps[0] == 1 and steps[-1] < SEARCH_STEPS
+    summary = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert summary["status"] == "stopped" and summary["steps_done"] == steps[-1]

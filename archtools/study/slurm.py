@@ -144,12 +144,16 @@ class StudyJob(submitit.helpers.Checkpointable):
                 **logs,
             )
         usr = env._usr_sig()
-        requeue = signal.getsignal(usr)  # submitit's handler: checkpoint() and requeue
-        signal.signal(usr, _stop_the_loop)
+        # submitit's handlers: USR2 checkpoint() and requeue, SIGTERM only logged; while the
+        # run runs, both stop the loop instead (the loop's own SIGTERM handler, in a loop)
+        saved = {sig: signal.getsignal(sig) for sig in (usr, signal.SIGTERM)}
+        for sig in saved:
+            signal.signal(sig, _stop_the_loop)
         try:
             row = run_one(StudyConfig.model_validate_json(self.cfg_json), run, self.study_dir)
         except RunStopped as exc:
-            signal.signal(usr, requeue)
+            _restore(saved)
+            requeue = saved[usr]
             if callable(requeue):  # rank 0 requeues and exits; the other ranks return here
                 requeue(usr, None)
             if main:
@@ -160,8 +164,7 @@ class StudyJob(submitit.helpers.Checkpointable):
                 update_record(record, state="failed", error=f"{type(exc).__name__}: {exc}")
             raise
         finally:
-            if signal.getsignal(usr) is _stop_the_loop:
-                signal.signal(usr, requeue)
+            _restore(saved)
         if main:
             update_record(record, state="done")
         return row
@@ -185,15 +188,22 @@ RESEND_S = 1.0
 """How often a stop asked for between two loops is asked again (the next loop then stops)."""
 
 
-def _stop_the_loop(signum: int, frame: FrameType | None) -> None:
-    """USR2 (time limit near): stop as SIGTERM does, through the loop's own handler.
+def _restore(saved: dict[int, Any]) -> None:
+    for sig, handler in saved.items():
+        if signal.getsignal(sig) is _stop_the_loop:
+            signal.signal(sig, handler)
 
-    The request is also repeated (SIGTERM to this process every :data:`RESEND_S`) so that a
-    signal arriving between the search and the training, where no loop listens, stops the
-    next loop after its first step instead of being lost.
+
+def _stop_the_loop(signum: int, frame: FrameType | None) -> None:
+    """USR2 (time limit near) or SIGTERM outside a loop: stop as SIGTERM stops a loop.
+
+    In a loop (its own SIGTERM handler installed) that handler is called: the loop stops
+    after the step it is in. The request is also repeated (SIGTERM to this process every
+    :data:`RESEND_S`) so that a signal arriving where no loop listens (between the search
+    and the training) stops the next loop after its first step instead of being lost.
     """
     handler = signal.getsignal(signal.SIGTERM)
-    if callable(handler):
+    if callable(handler) and handler is not _stop_the_loop:
         handler(signal.SIGTERM, frame)
     if not _RESENDING.is_set():
         _RESENDING.set()
