@@ -108,6 +108,19 @@ class Correlation:
         """(table - measured) / measured per architecture."""
         return np.array([(r["table_ms"] - r["measured_ms"]) / r["measured_ms"] for r in self.rows])
 
+    def calibration(self, n_fit: int = 20, seed: int = 0) -> dict[str, Any]:
+        """One scale factor (median of measured / table) fitted on ``n_fit`` random rows, the
+        rest held out: how much of the table's error is a constant factor on this machine."""
+        idx = np.random.default_rng(seed).permutation(len(self.rows))
+        fit, held = idx[:n_fit], idx[n_fit:]
+        y = np.array([r["measured_ms"] for r in self.rows])
+        x = np.array([r["table_ms"] for r in self.rows])
+        scale = float(np.median(y[fit] / x[fit]))
+        e = (scale * x[held] - y[held]) / y[held]
+        qs = {q: float(np.quantile(e, q / 100)) for q in (5, 50, 95)}
+        return {"n_fit": n_fit, "scale": scale, "held_out": len(held),
+                "within_10pct": int((np.abs(e) <= 0.1).sum()), "error_quantiles": qs}  # fmt: skip
+
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON."""
         e = self.errors()
@@ -117,6 +130,8 @@ class Correlation:
             "protocol": self.protocol.as_dict(), "load": self.load,
             "within_10pct": int((np.abs(e) <= 0.1).sum()), "n": len(self.rows),
             "error_quantiles": {q: float(np.quantile(e, q / 100)) for q in (5, 25, 50, 75, 95)},
+            "calibration": self.calibration() if len(self.rows) > 25 else None,
+            "wall_over_cpu": float(np.median([r["wall_ms"] / r["cpu_ms"] for r in self.rows])),
             "stats": self.stats(), "rows": self.rows,
         }  # fmt: skip
 
@@ -174,7 +189,9 @@ def correlate(
             sess = ort_session(pm.network(a).SerializeToString(), threads)
             t = protocol.time(lambda s=sess: s.run(None, {"image": x}))
             row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
-                                   "measured_ms": t.median_ms, "p90_ms": t.p90_ms}  # fmt: skip
+                                   "measured_ms": t.median_ms, "p90_ms": t.p90_ms,
+                                   "wall_ms": t.wall_median_ms,
+                                   "cpu_ms": t.cpu_median_ms}  # fmt: skip
             for c in CONVENTIONS:
                 row[f"flops.{c}"] = arch_cost(a, height, width, keypoints, c).total_flops
             row["params"] = arch_cost(a, height, width, keypoints).total_params
@@ -229,6 +246,18 @@ def scatter_png(res: Correlation) -> bytes:
     return buf.getvalue()
 
 
+def _calibration_lines(cal: dict[str, Any] | None) -> list[str]:
+    if cal is None:
+        return []
+    q = cal["error_quantiles"]
+    return [
+        f"- with one scale factor fitted on {cal['n_fit']} random architectures (measured / "
+        f"table, median: {cal['scale']:.2f}), {cal['within_10pct']} of the {cal['held_out']} "
+        f"held out are within +-10 % (error 5 % {q[5]:+.1%}, median {q[50]:+.1%}, 95 % "
+        f"{q[95]:+.1%})",
+    ]
+
+
 def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str:
     """The report page."""
     d = res.as_dict()
@@ -272,6 +301,9 @@ def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str
         f"median {q[50]:+.1%}, 75 % {q[75]:+.1%}, 95 % {q[95]:+.1%}",
         f"- median error of the uniform samples {np.median(e[kinds == 'uniform']):+.1%}, of the "
         f"budgeted ones {np.median(e[kinds == 'budget']):+.1%}",
+        f"- each run timed on both clocks: median wall / cpu time per architecture "
+        f"{d['wall_over_cpu']:.2f} (the time the thread waited, preempted, on the loaded machine)",
+        *_calibration_lines(d["calibration"]),
         "",
         f"![measured against predicted]({png_name})",
         "",
@@ -290,11 +322,13 @@ def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str
 
 
 def write_report(res: Correlation, table: LatencyTable, path: str) -> list[str]:
-    """Write ``path`` (Markdown), the scatter PNG and the rows' JSON beside it."""
+    """Write ``path`` (Markdown), the scatter PNG, the rows' JSON and the table beside it."""
     base, _ = os.path.splitext(path)
     ensure_dir(os.path.dirname(path) or ".")
     png, js = base + ".png", base + ".json"
     atomic_write_bytes(png, scatter_png(res))
     atomic_write_text(js, json.dumps(res.as_dict(), indent=1) + "\n")
+    lut = base + "-table.json"
+    table.save(lut)
     atomic_write_text(path, report_markdown(res, os.path.basename(png), table))
-    return [path, png, js]
+    return [path, png, js, lut]

@@ -213,8 +213,10 @@ class Timing:
 
     Attributes:
         count: timed runs (warm-up not counted).
-        median_ms, p90_ms, mean_ms, std_ms, min_ms: their statistics.
+        median_ms, p90_ms, mean_ms, std_ms, min_ms: their statistics, on ``clock``.
         seconds: wall time of the timed runs.
+        clock: ``wall`` or ``cpu`` (:data:`CLOCKS`).
+        wall_median_ms, cpu_median_ms: the median on both clocks (each run is timed on both).
     """
 
     count: int
@@ -224,6 +226,9 @@ class Timing:
     std_ms: float
     min_ms: float
     seconds: float
+    clock: str = "wall"
+    wall_median_ms: float = float("nan")
+    cpu_median_ms: float = float("nan")
 
     def entry(self) -> Entry:
         """As a latency-table entry."""
@@ -254,7 +259,6 @@ def time_runs(
     """
     if clock not in CLOCKS:
         raise unknown_name("clock", clock, tuple(CLOCKS), where="--clock")
-    tick = CLOCKS[clock]
     if min_runs < 1 or max_runs < min_runs or warmup < 0 or max_seconds <= 0:
         raise ArchtoolsError(
             f"timing needs 1 <= min_runs <= max_runs, warmup >= 0, a positive time limit "
@@ -262,18 +266,24 @@ def time_runs(
         )
     for _ in range(warmup):
         fn()
-    samples: list[int] = []
+    walls: list[int] = []
+    cpus: list[int] = []
+    wall, cpu = CLOCKS["wall"], CLOCKS["cpu"]
     start = time.perf_counter_ns()
     limit = start + int(max_seconds * 1e9)
-    while len(samples) < max_runs and (len(samples) < min_runs or time.perf_counter_ns() < limit):
-        t0 = tick()
+    while len(walls) < max_runs and (len(walls) < min_runs or time.perf_counter_ns() < limit):
+        w0, c0 = wall(), cpu()
         fn()
-        samples.append(tick() - t0)
-    a = np.asarray(samples, dtype=np.float64) / 1e6
+        c1, w1 = cpu(), wall()
+        walls.append(w1 - w0)
+        cpus.append(c1 - c0)
+    both = {k: np.asarray(v, dtype=np.float64) / 1e6 for k, v in (("wall", walls), ("cpu", cpus))}
+    a = both[clock]
     return Timing(
-        len(samples), float(np.median(a)), float(np.percentile(a, 90)), float(a.mean()),
+        len(a), float(np.median(a)), float(np.percentile(a, 90)), float(a.mean()),
         float(a.std(ddof=1)) if len(a) > 1 else 0.0, float(a.min()),
-        (time.perf_counter_ns() - start) / 1e9,
+        (time.perf_counter_ns() - start) / 1e9, clock, float(np.median(both["wall"])),
+        float(np.median(both["cpu"])),
     )  # fmt: skip
 
 
