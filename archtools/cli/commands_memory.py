@@ -3,7 +3,8 @@
 Parameters, gradients, AdamW state, buffers and the saved activations part by part
 (:mod:`archtools.flops.memory`); with ``--device-memory`` the plan of
 :mod:`archtools.flops.memplan` (which layers to recompute, refused when nothing fits).
-Torch is not imported.
+Torch is not imported, but for ``--impl fused``: the fused supernet's kept tensors are counted
+in two small training forward passes on the CPU (:func:`archtools.search.memory.fused_memory`).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ def memory_command(
     ),
     batch_size: int = typer.Option(16, "--batch-size", "-b", help="Images per step (per GPU)."),
     impl: str = typer.Option(
-        "naive", "--impl", help="naive (modelled); fused is not modelled and is refused."
+        "naive", "--impl", help="naive (modelled) or fused (--supernet: its kept tensors "
+        "counted at batches 2 and 3 on the CPU, extended to the batch)."
     ),
     activations: str = typer.Option(
         "lean", "--activations", help="The fused layers' mode (the naive layers ignore it)."
@@ -68,6 +70,9 @@ def memory_command(
     if device_memory is not None and device_memory <= 0:
         raise ArchtoolsError(f"--device-memory must be > 0 GiB, got {device_memory}")
     device = None if device_memory is None else int(device_memory * GIB)
+    if impl == "fused" and supernet:
+        _fused(h, w, batch_size, keypoints, amp, activations, device, fmt)
+        return
     del activations  # recorded by the fused layers only; the naive model does not use it
     plan = plan_memory(
         h, w, batch_size, device_bytes=device, keypoints=keypoints, arch=arch, amp=amp, impl=impl
@@ -92,3 +97,34 @@ def memory_command(
     title = f"saved activations, {h}x{w}, batch {batch_size}, amp {amp}"
     table = Table(["part", "saved MiB", "recomputed"], rows, title=title)
     emit(Output(data=data, tables=[table], summary=summary), fmt)
+
+
+def _fused(
+    h: int, w: int, batch: int, keypoints: int, amp: str, activations: str,
+    device: int | None, fmt: Format,
+) -> None:  # fmt: skip
+    """``--supernet --impl fused``: the counted estimate."""
+    from archtools.search.memory import fused_memory
+
+    data = fused_memory(h, w, batch, keypoints=keypoints, amp=amp, activations=activations,
+                        device_bytes=device)  # fmt: skip
+    if not data["modelled"]:
+        emit(Output(data=data, summary=[("not counted", data["why"])]), fmt)
+        return
+    counted = ", ".join(f"batch {b}: {n / MIB:,.1f} MiB" for b, n in
+                        zip(data["measured_batches"], data["measured_saved_bytes"], strict=True))
+    summary = [
+        ("parameters, gradients, AdamW, buffers", f"{data['state_bytes'] / MIB:,.1f} MiB"),
+        ("kept for the backward pass (counted)", counted),
+        ("saved activations", f"{data['saved_activation_bytes'] / GIB:,.2f} GiB (batch "
+                              f"{batch}, {data['per_sample_bytes'] / MIB:,.1f} MiB a sample)"),
+        ("total", f"{data['total_bytes'] / GIB:,.2f} GiB"),
+    ]  # fmt: skip
+    if device is not None and not data["fits"]:
+        raise ArchtoolsError(
+            f"batch {batch} does not fit: the fused step needs about "
+            f"{data['total_bytes'] / GIB:.2f} GiB, more than {data['usable']:.0%} of "
+            f"{device / GIB:.2f} GiB",
+            where="--batch-size",
+        )
+    emit(Output(data=data, summary=summary), fmt)

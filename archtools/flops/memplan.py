@@ -9,7 +9,8 @@ largest of those. :meth:`MemoryPlan.check_fits` refuses a batch that cannot fit 
 layer recomputed, with the estimate in the message.
 
 The estimate covers parameters, gradients, AdamW's state, buffers and saved activations (of
-the naive implementation: the fused one is not modelled); the backward pass's transient
+the naive implementation: the fused one's are counted, not modelled, by
+:func:`archtools.search.memory.fused_memory`); the backward pass's transient
 gradient buffers, library workspaces and the allocator's slack are not in it, so a plan fits
 when the estimate is at most ``usable`` (default 0.9) of the device's memory.
 
@@ -205,7 +206,8 @@ def plan_memory(
     if impl != "naive":
         raise ArchtoolsError(
             f"the memory model covers the naive implementation only, got impl {impl!r} (the "
-            "fused supernet's saved tensors are not modelled: measure them)",
+            "fused supernet's kept tensors are counted instead: "
+            "archtools.search.memory.fused_memory, archtools memory --supernet --impl fused)",
             where="--impl",
         )
     if not 0 < usable <= 1:
