@@ -69,7 +69,8 @@ def plan_for_run(
     if impl != "naive":
         fused = fused_memory(cfg.height, cfg.width, cfg.batch_size, keypoints=cfg.keypoints,
                              allowed=space.allowed, fusions=space.fusions, amp=amp,
-                             activations=cfg.activations, device_bytes=limit)  # fmt: skip
+                             activations=cfg.activations, device_bytes=limit,
+                             device=device)  # fmt: skip
         if fused["modelled"] and not fused["fits"]:
             raise ArchtoolsError(
                 f"batch {cfg.batch_size} does not fit: the fused step needs about "
@@ -167,11 +168,13 @@ def fused_memory(
     activations: str = "lean",
     device_bytes: int | None = None,
     usable: float = USABLE,
+    device: torch.device | str = "cpu",
 ) -> dict[str, Any]:
     """The fused supernet's step memory at ``batch``: the state of the analytic model (the
     same parameters as the naive one) plus its kept tensors, counted at two small batches
-    (:func:`fused_saved_bytes`) and extended linearly (what a step keeps grows with the
-    batch; the rest is fixed).
+    (:func:`fused_saved_bytes`, on ``device``: the fused path keeps other tensors on a GPU
+    than the CPU's lean path) and extended linearly (what a step keeps grows with the batch;
+    the rest is fixed).
     """
     from archtools.flops.memory import memory_dict, training_memory
 
@@ -182,7 +185,8 @@ def fused_memory(
                        "whose own saved-tensor hooks hold what they keep: not counted "
                        f"(counted: {', '.join(COUNTED_MODES)})"}  # fmt: skip
     counted = fused_saved_bytes(height, width, keypoints=keypoints, allowed=allowed,
-                                fusions=fusions, amp=amp, activations=activations)  # fmt: skip
+                                fusions=fusions, amp=amp, activations=activations,
+                                device=device)  # fmt: skip
     (b1, s1), (b2, s2) = sorted(counted.items())[:2]
     per_sample = (s2 - s1) / (b2 - b1)
     saved = round(s1 + per_sample * (batch - b1))
