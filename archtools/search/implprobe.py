@@ -1,23 +1,25 @@
 """``impl: auto`` by measurement: time both supernet implementations at the run's own shape.
 
 Before its first step a search with ``impl: auto`` on the CPU (rank 0 under DDP) builds the
-supernet twice, naive and fused, and takes :data:`~archtools.nn.backend.PROBE_WARMUP`
-untimed and then :data:`~archtools.nn.backend.PROBE_STEPS` timed search steps of each (a
-weights step, AdamW on the weights, and an architecture step, the alphas' gradients of the
-task loss plus the FLOPs hinge, AdamW on the alphas) on the run's first train and validation
-batches: the run's input size, per-process batch, candidates and fusions, gate,
-``activations``, autocast, torch threads and native build. The faster median step decides
-(:func:`~archtools.nn.backend.choose_impl`), and the figures are kept in the cache
-(:func:`~archtools.nn.backend.write_cached`), so a later run of the same shape on the same
-machine reads them instead (``run.json``'s ``impl.probe`` says which: ``cached``). Every
-other rank takes rank 0's verdict (one ``all_gather_object``). The probe's random draws
-(initial weights, the Gumbel samples) are taken from a forked generator, so a run is the same
-from its seed whether the verdict was timed or read. A resumed run keeps the choice its
-``run.json`` recorded.
+supernet twice, fused and then naive, and takes :data:`~archtools.nn.backend.PROBE_WARMUP`
+untimed weights step and then up to :data:`~archtools.nn.backend.PROBE_STEPS` timed search
+steps of each (a weights step, AdamW on the weights, and an architecture step, the alphas'
+gradients of the task loss plus the FLOPs hinge, AdamW on the alphas; the second gets one
+timed step only when that one took over :data:`CLEARLY_SLOWER` times the first's median) on
+the run's first train and validation batches: the run's input size, per-process batch,
+candidates and fusions, gate, ``activations``, autocast, torch threads and native build. The
+faster median step decides (:func:`~archtools.nn.backend.choose_impl`), and the figures are
+kept in the cache (:func:`~archtools.nn.backend.write_cached`), so a later run of the same
+shape on the same machine reads them instead (``run.json``'s ``impl.probe`` says which:
+``cached``). Every other rank takes rank 0's verdict (one ``all_gather_object``). The
+probe's random draws (initial weights, the Gumbel samples) are taken from a forked
+generator, so a run is the same from its seed whether the verdict was timed or read. A
+resumed run keeps the choice its ``run.json`` recorded; a run of fewer than
+:data:`PROBE_MIN_STEPS` steps times nothing (a cached verdict, else naive).
 
-The cost is six search steps (three of each) and two supernet builds, once per machine and
-shape; measured on a 2-core AVX2 EPYC at 64x64, batch 4 (the default config): see the README
-("The supernet on a CPU").
+The cost, once per machine and shape (default config, batch 4, every candidate, 2 threads,
+a 2-core AVX2 EPYC shared with other jobs, load average ~10): 160 s at 64x64, 4.8% of the
+200-step run it chose fused for; 591 s at 128x128, 3.5%.
 
 Example:
     >>> from archtools.search.config import build_search_config
