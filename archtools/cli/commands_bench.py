@@ -259,6 +259,73 @@ def bench_supernet(
     emit(Output(data=res, tables=[Table(cols, rows)], summary=summary), fmt)
 
 
+@bench_app.command("train")
+def bench_train(
+    spec: Path = typer.Option(
+        REPORTS / "train-synthetic-spec.json", "--spec", help="The spec trained (its input size)."
+    ),
+    part: str = typer.Option(
+        "sweep", "--part", help="sweep (the recipe's variants) or throughput (bare vs ours)."
+    ),
+    out: Path = typer.Option(
+        REPORTS / "train-synthetic.md", "--out", "-o", help="Markdown report (sweep)."
+    ),
+    runs: Path = typer.Option(
+        Path("runs") / "bench-train", "--runs", help="Run directories of the sweep."
+    ),
+    variants: str = typer.Option(
+        "default,mse,sigma2.5,lr1e-3,constant,batch16", "--variants",
+        help="Comma-separated: default, mse, sigma2.5, lr1e-3, constant, batch16.",
+    ),
+    steps: int = typer.Option(400, "--steps", help="Steps per variant."),
+    batch_size: int = typer.Option(8, "--batch-size", help="Batch (batch16 overrides it)."),
+    checkpoint_every: int = typer.Option(100, "--checkpoint-every", help="Steps between scores."),
+    test: int = typer.Option(200, "--test", help="Test-range scenes the kept weights score."),
+    val_size: int = typer.Option(100, "--val-size", help="Validation scenes per checkpoint."),
+    threads: int = typer.Option(1, "--threads", help="torch threads per run."),
+    repeat: int = typer.Option(3, "--repeat", help="Throughput: rounds of timed pairs."),
+    options: str = typer.Option(
+        "channels_last", "--options", help="Throughput: also time these (channels_last, compile)."
+    ),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """The training recipe's variants (learning curves), or a bare PyTorch step against ours."""
+    from archtools.bench.train import (
+        parse_variants,
+        run_throughput,
+        run_train_sweep,
+        write_train_report,
+    )
+    from archtools.errors import ArchtoolsError
+
+    if min(steps, checkpoint_every, test, threads, repeat, val_size) < 1:
+        raise ArchtoolsError(
+            "--steps, --checkpoint-every, --test, --val-size, --threads, --repeat: give >= 1"
+        )
+    if part == "throughput":
+        opts = tuple(o.strip() for o in options.split(",") if o.strip())
+        res = run_throughput(spec, batch_size=batch_size, threads=threads, repeat=repeat,
+                             options=opts)  # fmt: skip
+        rows = [["bare PyTorch (s/step)", res["bare_s"]], ["archtools train (s/step)",
+                res["archtools_s"]], ["bare / archtools", res["ratio"]]]  # fmt: skip
+        rows += [[f"{o} (s/step; default / it)", f"{v['s']} ({v['vs_default']})"]
+                 for o, v in res["options"].items()]  # fmt: skip
+        emit(Output(data=res, tables=[Table(["figure", "value"], rows)]), fmt)
+        return
+    if part != "sweep":
+        raise ArchtoolsError(f"--part must be sweep or throughput, got {part!r}")
+    names = parse_variants(variants)
+    res = run_train_sweep(
+        spec, runs, variants=names, steps=steps, batch_size=batch_size,
+        checkpoint_every=checkpoint_every, test=test, threads=threads, val_size=val_size,
+    )  # fmt: skip
+    files = write_train_report(res, out)
+    rows = [[r["variant"], r["test_kp_err_px"], r["test_add_s"], r["s_per_step"]]
+            for r in res["results"]]  # fmt: skip
+    emit(Output(data=res, tables=[Table(["variant", "test px", "test ADD(-S)", "s/step"], rows)],
+                summary=[("report", str(files[0]))]), fmt)  # fmt: skip
+
+
 app = typer.Typer()
 """The commands of this module (the ``bench`` group), added to the main app by ``cli.main``."""
 bench_app.add_typer(commands_data.bench_commands)

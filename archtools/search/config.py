@@ -141,7 +141,9 @@ class RunConfig(BaseModel):
     matmul_precision: Literal["highest", "high", "medium"] = Field(
         "high", description="CUDA: torch.set_float32_matmul_precision (high: TF32)"
     )
-    channels_last: bool = Field(False, description="CUDA: model and inputs channels-last")
+    channels_last: bool = Field(
+        False, description="model and inputs channels-last (CUDA; on the CPU in archtools train)"
+    )
     convention: str = DEFAULT_CONVENTION
 
     @field_validator("train_size", mode="before")
@@ -243,7 +245,8 @@ class SearchConfig(RunConfig):
     fit: FitMode = Field(
         "budget",
         description="fit the thresholded architecture to the budget (archtools.budget.fit): "
-        "budget (remove candidates until it fits), fill (then add back while it fits), none",
+        "budget (remove by least weight per FLOP saved until it fits, then add back what still "
+        "fits), fill (add back even when it already fitted, zero-cost candidates too), none",
     )
     sync_check_every: int = Field(25, ge=1, description="DDP: compare alphas across ranks")
     impl: Literal["auto", "naive", "fused"] = Field(
@@ -352,6 +355,11 @@ class TrainConfig(RunConfig):
         "cosine to 0); archtools.search.schedules.lr_at",
     )
     checkpoint_every: int = Field(200, ge=1)
+    compile: bool = Field(
+        False,
+        description="train through torch.compile (inductor); not the default: see "
+        "reports/train-synthetic.md for what it measured on a CPU",
+    )
     select: Literal["best", "last"] = Field(
         "best",
         description="which weights model.pt keeps: best (lowest validation keypoint error of "

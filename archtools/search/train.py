@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -200,7 +200,11 @@ class Training(RunLoop):
             self.order = batch_order(self.train, cfg.batch_size, cfg.seed, rt.rank, rt.world)
             self.total = cfg.resolved_steps(self.order.steps_per_epoch)
             self.net = self.to_device(build_network(spec))
+            if cfg.channels_last and rt.device.type == "cpu":  # CUDA: to_device did it
+                self.net = self.net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
             self.model: nn.Module = self.wrap_ddp(self.net)
+            if cfg.compile:  # the same parameters: checkpoints and model.pt are the plain net's
+                self.model = cast(nn.Module, torch.compile(self.model))
             self.opt = torch.optim.AdamW(
                 self.net.parameters(), lr=cfg.lr_weights, weight_decay=cfg.weight_decay
             )
@@ -310,6 +314,8 @@ class Training(RunLoop):
         cfg = self.cfg
         x, y, w = self.train.batch(self.order.indices(s), self.rt.device)
         x = self.inputs(s, "train", x)
+        if cfg.channels_last and self.rt.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
         self.opt.zero_grad(set_to_none=True)
         lr = lr_at(cfg.lr_schedule, cfg.lr_weights, s, self.total, cfg.lr_warmup)
         for group in self.opt.param_groups:

@@ -250,11 +250,14 @@ def run_study(
         ArchtoolsError: a bad config; a run's own error, naming the run.
     """
     plan = cfg.plan()
+    # run seed-major (every arm's first seed first), so that a study cut short has every arm
+    # at the same seeds; the rows come back in plan order
+    todo = sorted(plan, key=lambda r: (r.seed, plan.index(r)))
     n_jobs = jobs or cfg.jobs
     out = Path(study_dir)
     rows: dict[str, dict[str, Any]] = {}
     if n_jobs <= 1:
-        for run in plan:
+        for run in todo:
             try:
                 rows[run.run_id] = run_one(cfg, run, out)
             except ArchtoolsError as exc:
@@ -265,7 +268,7 @@ def run_study(
         with ProcessPoolExecutor(n_jobs, mp_context=get_context("spawn")) as pool:
             futures = {
                 pool.submit(_run_one_in_process, cfg.model_dump_json(), run, str(out)): run
-                for run in plan
+                for run in todo
             }
             for fut in as_completed(futures):
                 run = futures[fut]
