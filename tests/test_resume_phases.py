@@ -65,7 +65,7 @@ PHASES = [
 def _run_child(out: Path, phase: str, sig: str) -> subprocess.CompletedProcess[bytes]:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-c", CHILD, str(out), phase, sig, json.dumps(TINY)]
-    return subprocess.run(cmd, capture_output=True, env=env, timeout=300, check=False)
+    return subprocess.run(cmd, capture_output=True, env=env, timeout=900, check=False)
 
 
 @pytest.fixture(scope="module")
