@@ -66,14 +66,14 @@ def test_a_trimmed_checkpoint_of_an_unfinished_run_is_refused(tmp_path: Path) ->
     run_search(build_search_config(TINY), run)
     summary = _summary(run)
     (run / "run.json").write_text(json.dumps({**summary, "status": "stopped"}))
-    with pytest.raises(ArchtoolsError, match="no optimiser state.*--restart"):
+    with pytest.raises(ArchtoolsError, match=r"no optimiser state.*--restart"):
         run_search(build_search_config(TINY), run, resume=True)
 
 
 def test_a_finished_run_without_its_optimiser_state_is_not_extended(tmp_path: Path) -> None:
     run = tmp_path / "run"
     run_search(build_search_config(TINY), run)
-    with pytest.raises(ArchtoolsError, match="complete at step 2 and kept its weights only.*last"):
+    with pytest.raises(ArchtoolsError, match=r"complete at step 2 and kept its weights only.*last"):
         run_search(build_search_config({**TINY, "steps": 3}), run, resume=True)
     kept = {**TINY, "keep_checkpoint": "last"}
     run_search(build_search_config(kept), tmp_path / "last")
