@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 from pathlib import Path
 
@@ -46,8 +47,8 @@ def test_cosine_warms_up_then_decays_and_constant_is_flat() -> None:
     lrs = [lr_at("cosine", 1.0, s, 100, 0.2) for s in range(1, 101)]
     peak = int(np.argmax(lrs))
     assert peak == 19 and lrs[peak] == 1.0
-    assert all(a < b for a, b in zip(lrs[:peak], lrs[1 : peak + 1], strict=True))
-    assert all(a > b for a, b in zip(lrs[peak:], lrs[peak + 1 :], strict=False))
+    assert all(a < b for a, b in itertools.pairwise(lrs[: peak + 1]))
+    assert all(a > b for a, b in itertools.pairwise(lrs[peak:]))
     assert lrs[-1] > 0
     assert {lr_at("constant", 3e-3, s, 10) for s in range(1, 11)} == {3e-3}
 
@@ -88,7 +89,7 @@ def test_config_splits_stream_uses_the_stream_order() -> None:
     assert train.streamed and not val.streamed
     assert isinstance(batch_order(train, 2, 0), StreamOrder)
     assert isinstance(batch_order(val, 2, 0), BatchOrder)
-    x, y, w = train.batch(batch_order(train, 2, 0).indices(3), torch.device("cpu"))
+    x, y, _ = train.batch(batch_order(train, 2, 0).indices(3), torch.device("cpu"))
     assert x.shape == (2, 3, SIZE, SIZE) and y.shape[:2] == (2, 9)
     assert build_train_config({"train_size": "stream"}).train_size is None
     assert build_train_config({"train_size": 12}).train_size == 12
