@@ -38,6 +38,7 @@ TINY: dict[str, Any] = {
 BUDGET: dict[str, Any] = {
     **TINY, "steps": 150, "checkpoint_every": 50, "flops_unit": "budget", "lambda_start": 10.0,
     "lambda_end": 100.0, "lr_arch_start": 0.05, "lr_arch_end": 0.002, "eps_end": 0.01,
+    "impl": "fused",  # the kernels' order, named: auto would time both and may take either
 }  # fmt: skip
 REPRO: dict[str, Any] = {**TINY, "steps": 24, "checkpoint_every": 3}
 
