@@ -18,11 +18,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/archtools demo
 
+# Two processes (pytest-xdist; PYTEST_WORKERS=1 runs in one): tests sharing an expensive
+# fixture stay on one worker (tests/conftest.py groups them; --dist loadgroup).
+PYTEST_WORKERS ?= 2
+PYTEST_PARALLEL = $(if $(filter 1,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadgroup)
+
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_PARALLEL)
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check archtools tests

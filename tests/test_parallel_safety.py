@@ -40,7 +40,7 @@ def test_concurrent_builds_compile_once(tmp_path: Path) -> None:
                          stderr=subprocess.PIPE, text=True)
         for _ in range(2)
     ]  # fmt: skip
-    outs = [p.communicate(timeout=300) for p in procs]
+    outs = [p.communicate(timeout=1800) for p in procs]  # a loaded machine: minutes
     for p, (_, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err
     paths = {out.strip() for out, _ in outs}
