@@ -380,6 +380,7 @@ def run_allocator_bench(
     threads: int | None = None,
     batch: int = ALLOCATOR_BATCH,
     extra: dict[str, Any] | None = None,
+    report: str | Path | None = None,
 ) -> dict[str, Any]:
     """``archtools search``'s step with and without glibc's allocator kept from unmapping.
 
@@ -389,7 +390,8 @@ def run_allocator_bench(
     the median ratio of the paired steps (without over with: above 1, the setting is faster)
     and the peak RSS (``ru_maxrss`` after the steps, less the one after the imports) of each.
     ``adopt`` holds where the setting was faster and its peak at most :data:`NO_WORSE_MEMORY`
-    times the one without.
+    times the one without. With ``report``, :func:`write_allocator_report` writes the sizes
+    done after each (a long run cut short keeps what it measured).
     """
     from archtools.bench.supernet import _run_paced, cpu_info
 
@@ -404,8 +406,18 @@ def run_allocator_bench(
         got = _run_paced(group, _step_child_cmd)
         rows += [{**r, "retain_memory": keep} for r, (_, keep) in zip(got, variants, strict=True)]
         load.append(os.getloadavg())
+        res = _allocator_figures(rows, load, steps, warmup, batch, threads, cpu_info())
+        if report is not None:
+            write_allocator_report(res, report)
+    return res
+
+
+def _allocator_figures(
+    rows: list[dict[str, Any]], load: list[Any], steps: int, warmup: int, batch: int,
+    threads: int, cpu: dict[str, Any],
+) -> dict[str, Any]:  # fmt: skip
     verdicts = []
-    for size in sizes:
+    for size in dict.fromkeys(r["size"] for r in rows):
         for impl in ("naive", "fused"):
             by = {r["retain_memory"]: r for r in rows if (r["size"], r["impl"]) == (size, impl)}
             off, on = by[False], by[True]
@@ -421,7 +433,7 @@ def run_allocator_bench(
                 "adopt": ratio > 1.0 and peak_on <= NO_WORSE_MEMORY * peak_off,
             })  # fmt: skip
     return {"rows": rows, "verdicts": verdicts, "steps": steps, "warmup": warmup,
-            "batch": batch, "threads": threads, "cpu": cpu_info(), "load": load}  # fmt: skip
+            "batch": batch, "threads": threads, "cpu": cpu, "load": load}  # fmt: skip
 
 
 def write_allocator_report(res: dict[str, Any], path: str | Path) -> None:

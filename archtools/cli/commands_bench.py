@@ -130,7 +130,6 @@ def bench_search(
         run_allocator_bench,
         run_search_bench,
         run_step_bench,
-        write_allocator_report,
         write_search_report,
     )
     from archtools.errors import ArchtoolsError
@@ -144,9 +143,8 @@ def bench_search(
         )
     side, amps = parse_sizes(sizes), parse_amps(amp)
     if part == "allocator":
-        alloc = run_allocator_bench(side, steps, warmup, threads)
         report = out or REPORTS / "bench-allocator.md"
-        write_allocator_report(alloc, report)
+        alloc = run_allocator_bench(side, steps, warmup, threads, report=report)
         cols = ["input", "impl", "without / with", "peak MiB without", "peak MiB with", "adopt"]
         vrows = [[v["size"], v["impl"], v["ratio"], v["peak_off_mib"], v["peak_on_mib"],
                   v["adopt"]] for v in alloc["verdicts"]]  # fmt: skip
