@@ -177,3 +177,24 @@ def test_resume_keeps_the_best_weights(tmp_path: Path, trained: Path) -> None:
     assert a["step"] == b["step"]
     for k, v in b["state_dict"].items():
         assert torch.equal(a["state_dict"][k], v), k
+
+
+def test_eval_without_data_scores_scenes_of_the_test_range(trained: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from archtools.cli.main import app
+    from archtools.spec import save_spec
+
+    spec = tmp_path / "spec.json"
+    save_spec(_tiny_spec(), spec)
+    res = CliRunner().invoke(app, ["eval", str(spec), "--weights", str(trained / "model.pt"),
+                                   "--n", "5", "--records", "--format", "json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    first = SCENE_RANGES["test"]
+    assert [r["name"] for r in out["records"]] == [f"synthetic/0/{first + i}" for i in range(5)]
+    direct = evaluate(heatmap_fn(load_network(_tiny_spec(), trained / "model.pt")[0]),
+                      list(SyntheticDataset(5, SIZE, SIZE, first=first)), kind="logits")
+    assert out["summary"]["keypoint_error_px"] == pytest.approx(
+        direct.summary()["keypoint_error_px"]
+    )

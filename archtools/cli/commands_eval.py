@@ -69,7 +69,11 @@ def eval_cmd(
     weights: Path | None = typer.Option(
         None, "--weights", "-w", help="Checkpoint ({'state_dict': ..., 'spec': ...})."
     ),
-    data: Path = typer.Option(..., "--data", "-d", help="Data directory.", show_default=False),
+    data: Path | None = typer.Option(
+        None, "--data", "-d", show_default=False,
+        help="Data directory (none: --n synthetic scenes of the test range, default 200, which "
+        "no training or validation draws; archtools.data.synthetic.SCENE_RANGES).",
+    ),
     layout: str = typer.Option("synthetic", "--layout", "-l", help=LAYOUT_HELP),
     n: int | None = typer.Option(None, "--n", "-n", help="Evaluate at most N samples."),
     split: str | None = typer.Option(None, "--split", help=SPLIT_HELP),
@@ -115,8 +119,18 @@ def eval_cmd(
         raise ArchtoolsError(f"must be >= 1, got {batch_size}", where="--batch-size")
     arch = architecture(spec, step)
     h, w, k = arch.input.height, arch.input.width, arch.keypoints
-    dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split, limit=n,
-                          obj_ids=objects or None)  # fmt: skip
+    if data is None:
+        from archtools.data.synthetic import SCENE_RANGES, SyntheticDataset
+
+        if layout != "synthetic":
+            raise ArchtoolsError(f"--layout {layout} needs --data DIR", where="--data")
+        if n is not None and n < 1:
+            raise ArchtoolsError(f"must be >= 1, got {n}", where="--n")
+        first = SCENE_RANGES["test"]
+        dataset: Any = SyntheticDataset(200 if n is None else n, h, w, k, 0, first)
+    else:
+        dataset = open_layout(layout, data, height=h, width=w, keypoints=k, split=split,
+                              limit=n, obj_ids=objects or None)  # fmt: skip
     if len(dataset) == 0:
         raise ArchtoolsError("no samples to evaluate", where=str(data))
 
