@@ -10,9 +10,12 @@ checks the ``fma2`` convention against ``torch.utils.flop_counter.FlopCounterMod
 count.
 
 Example:
-    >>> report = verify_space(40, 48)
-    >>> report.ok, len(report.checks) > 600
-    (True, True)
+    >>> from archtools.space import Arch
+    >>> report = verify_arch(Arch((1,) * 16, 0), 32, 32)  # the first candidate on every layer
+    >>> report.ok, len(report.checks)
+    (True, 35)
+
+    (:func:`verify_space` checks every candidate at once; the tests run it at four sizes.)
 """
 
 from __future__ import annotations
@@ -109,12 +112,32 @@ def _params(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
 
-def verify_space(height: int, width: int, keypoints: int = DEFAULT_KEYPOINTS) -> VerifyReport:
-    """Every candidate on every layer, every fusion, stem, head, total: analytic vs fvcore."""
+def _all_candidates(keypoints: int, network: nn.Module | None) -> nn.Module:
+    """``network`` (an all-candidates network built for ``keypoints``), else a new one."""
     from archtools.nn import build_all_candidates_network
 
+    if network is None:
+        return build_all_candidates_network(keypoints)
+    if getattr(network, "arch", None) is not None:
+        raise ValueError("network is one architecture's, not the all-candidates network")
+    if getattr(network, "keypoints", keypoints) != keypoints:
+        raise ValueError(f"network has {network.keypoints} keypoints, not {keypoints}")
+    return network
+
+
+def verify_space(
+    height: int,
+    width: int,
+    keypoints: int = DEFAULT_KEYPOINTS,
+    network: nn.Module | None = None,
+) -> VerifyReport:
+    """Every candidate on every layer, every fusion, stem, head, total: analytic vs fvcore.
+
+    ``network``: the all-candidates network to trace (``build_all_candidates_network``; by
+    default built here). Counting leaves a network as it was, so one can serve many checks.
+    """
     costs = space_costs(height, width, keypoints, "fvcore")
-    model = build_all_candidates_network(keypoints)
+    model = _all_candidates(keypoints, network)
     measured = fvcore_by_module(model, height, width)
     rep = VerifyReport(height, width, "fvcore", "fvcore")
     add = rep.checks.append
@@ -185,12 +208,16 @@ def flop_counter_by_module(model: nn.Module, height: int, width: int) -> dict[st
     return out
 
 
-def verify_fma2(height: int, width: int, keypoints: int = DEFAULT_KEYPOINTS) -> VerifyReport:
-    """The ``fma2`` convention against FlopCounterMode (forward), per candidate and in total."""
-    from archtools.nn import build_all_candidates_network
-
+def verify_fma2(
+    height: int,
+    width: int,
+    keypoints: int = DEFAULT_KEYPOINTS,
+    network: nn.Module | None = None,
+) -> VerifyReport:
+    """The ``fma2`` convention against FlopCounterMode (forward), per candidate and in total
+    (``network`` as in :func:`verify_space`)."""
     costs = space_costs(height, width, keypoints, "fma2")
-    model = build_all_candidates_network(keypoints)
+    model = _all_candidates(keypoints, network)
     measured = flop_counter_by_module(model, height, width)
     rep = VerifyReport(height, width, "fma2", "FlopCounterMode")
     for i in range(NUM_LAYERS):
@@ -278,6 +305,28 @@ def _import_calflops() -> Any:
     return importlib.import_module("calflops.flops_counter")
 
 
+_HOOK_DICTS = ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks")
+
+
+@contextmanager
+def _hooks_restored(module: nn.Module) -> Iterator[None]:
+    """Remove the module hooks a counter registered and left behind (ptflops' aten backend
+    leaves one per module), so that the module can be counted again as it was."""
+    before = {
+        (id(m), name): set(getattr(m, name, {})) for m in module.modules() for name in _HOOK_DICTS
+    }
+    try:
+        yield
+    finally:
+        for m in module.modules():
+            for name in _HOOK_DICTS:
+                hooks = getattr(m, name, None)
+                if hooks is None:
+                    continue
+                for key in set(hooks) - before.get((id(m), name), set()):
+                    del hooks[key]
+
+
 def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -> int:
     """The count of ``module`` on input ``inp`` (one positional argument) by a real counter.
 
@@ -294,7 +343,7 @@ def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -
     """
     module.train(training)
     grad = torch.enable_grad() if tool == "torch-train" else torch.no_grad()
-    with _silenced(), grad:
+    with _silenced(), grad, _hooks_restored(module):
         if tool == "fvcore":
             from fvcore.nn import FlopCountAnalysis
 
@@ -310,6 +359,7 @@ def tool_count(tool: str, module: nn.Module, inp: Any, training: bool = False) -
                 out = module(inp)
                 if tool == "torch-train":
                     out.sum().backward()
+            module.zero_grad(set_to_none=True)  # the module as it was (it may be counted again)
             return int(fcm.get_total_flops())
         if tool == "thop":
             import thop
@@ -480,6 +530,7 @@ def verify_dialect(
     keypoints: int = DEFAULT_KEYPOINTS,
     training: bool = False,
     layers: Sequence[int] | None = None,
+    network: nn.Module | None = None,
 ) -> VerifyReport:
     """Every candidate on every layer, every fusion, the stem and the head: dialect vs its tool.
 
@@ -488,13 +539,12 @@ def verify_dialect(
     compares with the analytic table of the dialect, as integers (``layers``: only the
     candidates of these layers). A part's input requires
     grad in ``torch-train`` except the stem's (the image). calflops cannot profile a module
-    without parameters (an identity ``skip``); those count 0 without a run.
+    without parameters (an identity ``skip``); those count 0 without a run. ``network``: the
+    all-candidates network to count (by default built here; see :func:`verify_space`).
     """
-    from archtools.nn import build_all_candidates_network
-
     tool = TOOL_OF[dialect]
     costs = space_costs(height, width, keypoints, dialect, training)
-    model = build_all_candidates_network(keypoints)
+    model = _all_candidates(keypoints, network)
     parts: list[tuple[str, int]] = [("stem", costs.stem_flops), ("head", costs.head_flops)]
     for i in range(NUM_LAYERS) if layers is None else layers:
         for j, name in enumerate(CANDIDATE_NAMES):
@@ -523,11 +573,18 @@ def verify_dialect_arch(
     width: int,
     keypoints: int = DEFAULT_KEYPOINTS,
     training: bool = False,
+    network: nn.Module | None = None,
 ) -> Check:
-    """The whole network of one architecture: the dialect's total against its tool's."""
+    """The whole network of one architecture: the dialect's total against its tool's.
+
+    ``network``: ``build_network(arch, keypoints=keypoints)`` built once by the caller (by
+    default built here).
+    """
     from archtools.nn import build_network
 
-    model = build_network(arch, keypoints=keypoints)
+    model = build_network(arch, keypoints=keypoints) if network is None else network
+    if getattr(model, "arch", arch) != arch or getattr(model, "keypoints", keypoints) != keypoints:
+        raise ValueError(f"network is not {arch.compact_id()} with {keypoints} keypoints")
     cost = arch_cost(arch, height, width, keypoints, dialect, training)
     measured = tool_count(TOOL_OF[dialect], model, torch.zeros(1, 3, height, width), training)
     return Check(f"{arch.compact_id()} at {height}x{width}", "flops", cost.total_flops, measured)
@@ -560,16 +617,15 @@ def verify_dialect_supernet(
     width: int,
     keypoints: int = DEFAULT_KEYPOINTS,
     training: bool = False,
+    network: nn.Module | None = None,
 ) -> Check:
     """The network holding every candidate on every layer and every fusion, in one tool run.
 
     Its count is the sum of every part's (the candidates' outputs and the fusions' are summed,
     additions that no dialect counts), so this one run checks the whole table at once;
-    :func:`verify_dialect` checks the parts one by one.
+    :func:`verify_dialect` checks the parts one by one. ``network`` as in :func:`verify_space`.
     """
-    from archtools.nn import build_all_candidates_network
-
-    model = build_all_candidates_network(keypoints)
+    model = _all_candidates(keypoints, network)
     analytic = space_costs(height, width, keypoints, dialect, training).supernet_flops
     measured = tool_count(TOOL_OF[dialect], model, torch.zeros(1, 3, height, width), training)
     return Check(f"supernet at {height}x{width}", "flops", analytic, measured)

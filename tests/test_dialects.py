@@ -22,12 +22,15 @@ import sys
 import pytest
 import torch
 
+from archtools.nn.network import Network
+from archtools.space import Arch
 from archtools.verify import (
     PROOF_EVAL_SIZES,
     PROOF_LAYERS,
     PROOF_TRAIN_SIZES,
     TOOL_OF,
     proof_archs,
+    tool_count,
     verify_dialect,
     verify_dialect_arch,
     verify_dialect_supernet,
@@ -70,44 +73,77 @@ def test_every_measured_dialect_has_a_tool() -> None:
     assert set(MEASURED) == set(TOOL_OF) - {"fma2"}
 
 
+# The networks counted are built once per test process (tests/conftest.py); every tool run
+# leaves them as built.
+
+
 @pytest.mark.parametrize("dialect", MEASURED)
-def test_parts_eval_small(dialect: str) -> None:
+def test_parts_eval_small(dialect: str, all_candidates_network: Network) -> None:
     _need(dialect)
-    _assert_ok(verify_dialect(dialect, *PROOF_EVAL_SIZES[1], layers=PROOF_LAYERS))
+    net = all_candidates_network
+    _assert_ok(verify_dialect(dialect, *PROOF_EVAL_SIZES[1], layers=PROOF_LAYERS, network=net))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dialect", MEASURED)
-def test_parts_eval_large(dialect: str) -> None:
+def test_parts_eval_large(dialect: str, all_candidates_network: Network) -> None:
     _need(dialect)
-    _assert_ok(verify_dialect(dialect, *PROOF_EVAL_SIZES[0], layers=PROOF_LAYERS))
+    net = all_candidates_network
+    _assert_ok(verify_dialect(dialect, *PROOF_EVAL_SIZES[0], layers=PROOF_LAYERS, network=net))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dialect", TRAINING)
-def test_parts_training(dialect: str) -> None:
+def test_parts_training(dialect: str, all_candidates_network: Network) -> None:
     # at the first training size; the whole networks run training mode at the second
     _need(dialect)
-    _assert_ok(verify_dialect(dialect, *PROOF_TRAIN_SIZES[0], training=True, layers=PROOF_LAYERS))
+    rep = verify_dialect(dialect, *PROOF_TRAIN_SIZES[0], training=True, layers=PROOF_LAYERS,
+                         network=all_candidates_network)  # fmt: skip
+    _assert_ok(rep)
 
 
 @pytest.mark.parametrize("dialect", MEASURED)
-def test_whole_networks_one_per_fusion(dialect: str) -> None:
+def test_whole_networks_one_per_fusion(
+    dialect: str, proof_networks: list[tuple[Arch, Network]]
+) -> None:
     _need(dialect)
-    for arch in proof_archs():
-        check = verify_dialect_arch(dialect, arch, *PROOF_EVAL_SIZES[1])
+    assert [a for a, _ in proof_networks] == proof_archs()
+    for arch, net in proof_networks:
+        check = verify_dialect_arch(dialect, arch, *PROOF_EVAL_SIZES[1], network=net)
         assert check.ok, check
         if dialect in TRAINING:
-            check = verify_dialect_arch(dialect, arch, *PROOF_TRAIN_SIZES[1], training=True)
+            check = verify_dialect_arch(
+                dialect, arch, *PROOF_TRAIN_SIZES[1], training=True, network=net
+            )
             assert check.ok, check
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dialect", MEASURED)
-def test_every_candidate_on_every_layer_at_once(dialect: str) -> None:
+def test_every_candidate_on_every_layer_at_once(
+    dialect: str, all_candidates_network: Network
+) -> None:
     _need(dialect)
-    check = verify_dialect_supernet(dialect, *PROOF_EVAL_SIZES[1])
+    check = verify_dialect_supernet(dialect, *PROOF_EVAL_SIZES[1], network=all_candidates_network)
     assert check.ok, check
+
+
+def test_counting_leaves_a_network_as_built(all_candidates_network: Network) -> None:
+    # what lets one network serve every proof: no tool leaves a gradient, a hook, a buffer or
+    # a changed weight behind (the stem: its input is the image)
+    stem = all_candidates_network.stem
+    weights = {k: p.detach().clone() for k, p in stem.named_parameters()}
+    keys = list(stem.state_dict())
+    for dialect in MEASURED:
+        if not _installed(PACKAGE[dialect]):
+            continue
+        for training in (False, True):
+            tool_count(TOOL_OF[dialect], stem, torch.zeros(1, 3, 40, 48), training)
+            assert list(stem.state_dict()) == keys, dialect
+            for m in stem.modules():
+                assert not (m._forward_hooks or m._forward_pre_hooks), (dialect, m)
+            for k, p in stem.named_parameters():
+                assert p.grad is None and torch.equal(p, weights[k]), (dialect, k)
 
 
 class _SplitGroups(torch.nn.Module):

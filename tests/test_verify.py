@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import pytest
 
+from archtools.nn.network import Network
 from archtools.space import SearchSpace
 from archtools.verify import verify_arch, verify_fma2, verify_space
 
@@ -21,8 +22,10 @@ def _assert_ok(report) -> None:  # type: ignore[no-untyped-def]
     assert len(report.checks) == 16 * 19 * 2 + 4 * 2 + 2 * 2 + 2
 
 
-def test_every_candidate_every_layer_every_fusion_fast_size() -> None:
-    _assert_ok(verify_space(*FAST_SIZE))
+def test_every_candidate_every_layer_every_fusion_fast_size(
+    all_candidates_network: Network,
+) -> None:
+    _assert_ok(verify_space(*FAST_SIZE, network=all_candidates_network))
 
 
 @pytest.mark.slow
@@ -31,8 +34,8 @@ def test_every_candidate_at_more_sizes(hw: tuple[int, int]) -> None:
     _assert_ok(verify_space(*hw, keypoints=11))
 
 
-def test_fma2_matches_flop_counter_mode() -> None:
-    rep = verify_fma2(48, 80)
+def test_fma2_matches_flop_counter_mode(all_candidates_network: Network) -> None:
+    rep = verify_fma2(48, 80, network=all_candidates_network)
     assert rep.ok, rep.mismatches[:10]
     assert len(rep.checks) == 16 * 19 + 4 + 1
 
