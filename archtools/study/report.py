@@ -465,7 +465,8 @@ def write_report(
                 r["run"],
                 f"{r['budget_gflops']:g}",
                 *(
-                    f"{v:.5f} ({(v - r['budget_gflops']) / r['budget_gflops']:+.1%})"
+                    "-" if math.isnan(v)  # e.g. the random arm searched nothing
+                    else f"{v:.5f} ({(v - r['budget_gflops']) / r['budget_gflops']:+.1%})"
                     for v in (
                         _num(r.get("expected_gflops")),
                         _num(r.get("thresholded_gflops")),
