@@ -46,10 +46,17 @@ def test_sweep_trains_each_variant_and_writes_the_report(spec: Path, tmp_path: P
     assert out.with_suffix(".png").stat().st_size > 0
     saved = json.loads(out.with_suffix(".json").read_text())
     assert saved["centre_px"] > 0 and saved["test_scenes"] == 3
-    # a second call reads the finished runs instead of training them again
-    again = CliRunner().invoke(app, args)
-    assert again.exit_code == 0
-    assert json.loads(again.stdout)["results"][0]["curve"] == data["results"][0]["curve"]
+    # a second call reads the finished runs instead of training them again, and an extra
+    # finished run (here the first variant's own directory) is read and scored the same way
+    extra = tmp_path / "runs" / "default"
+    again = CliRunner().invoke(app, [*args, "--extra-run", str(extra)])
+    assert again.exit_code == 0, again.output
+    second = json.loads(again.stdout)["results"]
+    assert second[0]["curve"] == data["results"][0]["curve"]
+    assert second[2]["variant"] == "default" and second[2]["curve"] == second[0]["curve"]
+    assert second[2]["test_kp_err_px"] == pytest.approx(second[0]["test_kp_err_px"])
+    bad = CliRunner().invoke(app, [*args, "--extra-run", str(tmp_path)])
+    assert bad.exit_code != 0 and "not a training run directory" in str(bad.exception)
 
 
 def test_throughput_times_bare_and_ours_in_turns(spec: Path) -> None:

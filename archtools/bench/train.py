@@ -84,10 +84,13 @@ def run_train_sweep(
     val_size: int = 100,
     test: int = 200,
     threads: int = 1,
+    extra_runs: tuple[Path, ...] = (),
 ) -> dict[str, Any]:
     """Train ``spec_path`` once per variant into ``out_dir/<variant>`` (module docstring).
 
     A variant whose run directory already holds a finished run is read, not trained again.
+    ``extra_runs`` are finished ``archtools train`` runs of the same spec (e.g. a longer one)
+    read and scored the same way; their settings come from their own ``run.json``.
     """
     from archtools.bench.supernet import cpu_info, cpu_line
     from archtools.data.synthetic import SCENE_RANGES, SyntheticDataset
@@ -123,9 +126,42 @@ def run_train_sweep(
             "wall_s": round(wall if not done else float(summary.get("wall_s", 0.0)), 1),
             "s_per_step": round(float(summary.get("wall_s", 0.0)) / max(1, steps), 4),
         })  # fmt: skip
+    for run in extra_runs:
+        summary = _finished(run)
+        recipe = summary.get("recipe", {})
+        net, info = load_network(spec, run / "model.pt")
+        final = evaluate(heatmap_fn(net), scenes, kind=info["outputs"] or "logits").summary()
+        steps_done = int(summary.get("steps_done", 0))
+        results.append({
+            "variant": run.name, "overrides": {"run": str(run), **{k: recipe.get(k) for k in (
+                "lr_schedule", "lr_peak", "task_loss", "heatmap_sigma")}},
+            "batch_size": int(recipe.get("batch_size", 0)), "steps": steps_done,
+            "curve": _curve(run), "best": summary.get("best"),
+            "test_kp_err_px": final["keypoint_error_px"], "test_add_s": final["add_s_accuracy"],
+            "wall_s": float(summary.get("wall_s", 0.0)),
+            "s_per_step": round(float(summary.get("wall_s", 0.0)) / max(1, steps_done), 4),
+        })  # fmt: skip
     return {"spec": str(spec_path), "compact_id": spec.compact_id(), "input": [h, w],
             "test_scenes": test, "val_scenes": val_size, "threads": threads,
             "cpu": cpu_line(cpu_info()), "results": results}  # fmt: skip
+
+
+def _finished(run: Path) -> dict[str, Any]:
+    """``run.json`` of a finished training run.
+
+    Raises:
+        ArchtoolsError: not a finished ``archtools train`` run.
+    """
+    try:
+        summary = json.loads((run / "run.json").read_text())
+    except (OSError, ValueError):
+        raise ArchtoolsError("not a training run directory (no readable run.json)",
+                             where=str(run)) from None  # fmt: skip
+    if not isinstance(summary, dict) or summary.get("status") != "complete":
+        raise ArchtoolsError("the training run has not finished", where=str(run))
+    if not (run / "model.pt").is_file():
+        raise ArchtoolsError("the training run has no model.pt", where=str(run))
+    return summary
 
 
 def run_throughput(
@@ -278,6 +314,20 @@ def write_train_report(res: dict[str, Any], path: str | Path) -> list[Path]:
             f"({best.get('step', '-')}) | {r['test_kp_err_px']:.2f} | {r['test_add_s']:.3f} | "
             f"{r['s_per_step']:.3f} |"
         )
+    tp_path = p.with_name(p.stem + "-throughput.json")
+    if tp_path.is_file():
+        tp = json.loads(tp_path.read_text())
+        lines += [
+            "", "## Throughput: a bare PyTorch step against `archtools train`'s", "",
+            f"`archtools bench train --part throughput` ({tp['cpu']}; batch {tp['batch_size']}, "
+            f"{tp['threads']} thread(s), {tp['pairs']} steps of each timed in turns; figures in "
+            f"`{tp_path.name}`): bare {tp['bare_s']} s, archtools {tp['archtools_s']} s per step, "
+            f"ratio bare / archtools **{tp['ratio']}**.",
+        ]  # fmt: skip
+        for name, v in tp.get("options", {}).items():
+            extra = f" (compiling took {tp['compile_s']} s)" if name == "compile" else ""
+            lines.append(f"- `{name}: true`: {v['s']} s per step, {v['vs_default']}x the "
+                         f"default's speed{extra}.")  # fmt: skip
     lines += ["", "Validation keypoint error (px) at each checkpoint:", ""]
     for r in res["results"]:
         pts = ", ".join(f"{c['step']}: {c['kp_err_px']:.2f}" for c in r["curve"])

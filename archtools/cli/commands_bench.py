@@ -285,9 +285,14 @@ def bench_train(
     options: str = typer.Option(
         "channels_last", "--options", help="Throughput: also time these (channels_last, compile)."
     ),
+    extra_run: list[Path] | None = typer.Option(
+        None, "--extra-run", help="Sweep: also read this finished train run (repeatable)."
+    ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """The training recipe's variants (learning curves), or a bare PyTorch step against ours."""
+    import json
+
     from archtools.bench.train import (
         parse_variants,
         run_throughput,
@@ -295,6 +300,7 @@ def bench_train(
         write_train_report,
     )
     from archtools.errors import ArchtoolsError
+    from archtools.io import atomic_write_text
 
     if min(steps, checkpoint_every, test, threads, repeat, val_size) < 1:
         raise ArchtoolsError(
@@ -308,6 +314,8 @@ def bench_train(
                 res["archtools_s"]], ["bare / archtools", res["ratio"]]]  # fmt: skip
         rows += [[f"{o} (s/step; default / it)", f"{v['s']} ({v['vs_default']})"]
                  for o, v in res["options"].items()]  # fmt: skip
+        saved = out.with_name(out.stem + "-throughput.json")  # the sweep's report reads it
+        atomic_write_text(saved, json.dumps(res, indent=2) + "\n")
         emit(Output(data=res, tables=[Table(["figure", "value"], rows)]), fmt)
         return
     if part != "sweep":
@@ -316,6 +324,7 @@ def bench_train(
     res = run_train_sweep(
         spec, runs, variants=names, steps=steps, batch_size=batch_size,
         checkpoint_every=checkpoint_every, test=test, threads=threads, val_size=val_size,
+        extra_runs=tuple(extra_run or ()),
     )  # fmt: skip
     files = write_train_report(res, out)
     rows = [[r["variant"], r["test_kp_err_px"], r["test_add_s"], r["s_per_step"]]
