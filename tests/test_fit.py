@@ -266,3 +266,29 @@ def test_bad_mode_is_refused() -> None:
     arch = Arch((1,) * NUM_LAYERS, 0)
     with pytest.raises(ArchtoolsError, match="fit mode"):
         fit_to_budget(arch, np.ones((16, 19)), np.ones(4), 1, costs, mode="tight")
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), share=st.floats(0.05, 0.95))
+def test_argmax_architectures_keep_one_candidate_per_layer(seed: int, share: float) -> None:
+    """The softmax (DARTS) rule keeps one candidate per layer: the fit swaps back, never adds."""
+    rng = np.random.default_rng(seed)
+    costs = space_costs(64, 64, 9)
+    held = SearchSpace.restricted(["k3_e1_g3", "k3_e3_g5", "k5_e6_g3", "skip"]).allowed
+    hmask = np.array([[m >> j & 1 for j in range(NUM_CANDIDATES)] for m in held], bool)
+    w = np.where(hmask, rng.dirichlet(np.ones(NUM_CANDIDATES), NUM_LAYERS), 0.0)
+    p = rng.dirichlet(np.ones(NUM_FUSIONS))
+    arch = Arch(tuple(mask_ints(select(w, 0.5, "argmax", hmask))), int(np.argmax(p)))
+    lo, hi = min_flops(costs, hmask), exact_flops(costs, arch)
+    budget = int(lo + share * max(0, hi - lo))
+    fit = fit_to_budget(arch, w, p, budget, costs, held=hmask, keep_one=True)
+    assert fit.fits and fit.flops <= budget
+    assert fit.flops == arch_cost(fit.arch, 64, 64, 9).total_flops
+    assert all(bin(m).count("1") == 1 for m in fit.arch.masks)
+    assert not any(mv.kind == "add" for mv in fit.moves)
+    # maximal: no layer left on a swapped-in candidate could take its own one back
+    for i, (was, now) in enumerate(zip(arch.masks, fit.arch.masks, strict=True)):
+        if was != now:
+            back = list(fit.arch.masks)
+            back[i] = was
+            assert exact_flops(costs, Arch(tuple(back), fit.arch.fusion)) > budget

@@ -180,6 +180,7 @@ def decide(inputs: SelectionInputs, height: int, width: int, keypoints: int) -> 
         fit = fit_to_budget(
             arch, w, p, int(np.floor(inputs.budget_gflops * GFLOP)), costs,
             held=inputs.held, fusion_held=inputs.fusion_held, mode=inputs.fit or "budget",
+            keep_one=inputs.selection == "argmax",
         )  # fmt: skip
     return Decision(arch, fit.arch if fit is not None else arch, expected, fit)
 

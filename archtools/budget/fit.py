@@ -31,6 +31,11 @@ convention's cost of one addition of a layer's outputs (0 under fvcore).
    the budget (a property test checks both on random weights and budgets, over the full space
    and restricted ones).
 
+With ``keep_one`` (the argmax selection of the softmax/DARTS gate: one candidate per layer by
+construction) step 4 adds nothing: a layer swapped in step 3 gets its own candidate back in
+place of the cheapest, highest weight first, while that still fits, so the architecture keeps
+one candidate per layer.
+
 Any budget >= :func:`min_flops` (each layer's cheapest held candidate, the cheapest held
 fusion) is met after step 3. ``fit: fill`` runs step 4 whether or not the architecture had to
 shrink, and its pool also takes the free (zero-cost) candidates of positive weight.
@@ -240,6 +245,7 @@ def fit_to_budget(
     held: np.ndarray | None = None,
     fusion_held: np.ndarray | None = None,
     mode: str = "budget",
+    keep_one: bool = False,
 ) -> BudgetFit:
     """Fit ``arch`` to ``budget_flops`` by the rules of the module docstring.
 
@@ -252,6 +258,7 @@ def fit_to_budget(
         held: (16, 19) candidates the space holds (default all); only these are swapped or added.
         fusion_held: (4,) fusions held (default all).
         mode: ``none``, ``budget`` or ``fill``.
+        keep_one: one candidate per layer (argmax selection): step 4 swaps back, never adds.
 
     Returns:
         The fit (``fits`` is False only when the budget is below :func:`min_flops`).
@@ -330,7 +337,18 @@ def fit_to_budget(
             if up:
                 set_fusion(max(up, key=lambda k: (p[k], -k)))
     refill = mode == "fill" or (mode == "budget" and bool(moves))
-    if refill and flops <= budget_flops:  # 4b. add back while it fits
+    if keep_one and refill and flops <= budget_flops:  # 4b. swap back, one per layer
+        swapped = {
+            i: _bits(arch.masks[i])[0]
+            for i in range(NUM_LAYERS)
+            if masks[i] != arch.masks[i] and len(_bits(arch.masks[i])) == 1
+        }
+        for i in sorted(swapped, key=lambda i: (-float(w[i, swapped[i]]), i)):
+            back = 1 << swapped[i]
+            if flops - layer_cost(i, masks[i]) + layer_cost(i, back) <= budget_flops:
+                move("swap", i, f"{CANDIDATE_NAMES[_bits(masks[i])[0]]}->"
+                     f"{CANDIDATE_NAMES[swapped[i]]}", back)  # fmt: skip
+    elif refill and flops <= budget_flops:  # 4b. add back while it fits
         _add_back(w, h, cf, add, masks, taken, mode, budget_flops - flops, move)
     fitted = Arch(tuple(masks), fusion)
     exact = exact_flops(costs, fitted)
@@ -398,6 +416,7 @@ def fit_spec(
     held: np.ndarray | None = None,
     fusion_held: np.ndarray | None = None,
     mode: str = "budget",
+    keep_one: bool = False,
 ) -> tuple[ArchSpec, BudgetFit]:
     """:func:`fit_to_budget` on a spec; the fitted spec's ``meta["fit"]`` holds the summary.
 
@@ -413,6 +432,7 @@ def fit_spec(
         held=held,
         fusion_held=fusion_held,
         mode=mode,
+        keep_one=keep_one,
     )
     new = ArchSpec.from_arch(
         fit.arch,

@@ -151,7 +151,8 @@ def discretize_cmd(
         budget, i, fit = spec.meta["budget_gflops"], t.step_index(step), fit or "budget"
         source = f"trace step {spec.meta['step']} (the weights before its architecture update)"
         if budget is not None:
-            held = {"held": t.held, "fusion_held": t.fusion_held, "mode": fit}
+            held = {"held": t.held, "fusion_held": t.fusion_held, "mode": fit,
+                    "keep_one": spec.meta.get("mode") == "argmax"}  # fmt: skip
             spec, _ = fit_spec(spec, t.weights[i], t.fusion[i], budget, t.costs(), **held)
     if output is not None:
         save_spec(spec, output)

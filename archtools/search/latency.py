@@ -89,12 +89,13 @@ class LatencyBudget:
         held: np.ndarray | None = None,
         fusion_held: np.ndarray | None = None,
         mode: str = "budget",
+        keep_one: bool = False,
     ) -> BudgetFit:
         """:func:`fit_to_budget` of ``arch`` against the table (budget rounded down to 1 ns)."""
         budget_ns = int(np.floor(self.budget_ms * NS_PER_MS))
         return fit_to_budget(
             arch, weights, fusion_probs, budget_ns, self.costs,
-            held=held, fusion_held=fusion_held, mode=mode,
+            held=held, fusion_held=fusion_held, mode=mode, keep_one=keep_one,
         )  # fmt: skip
 
     def summary(self, expected_ms: float, fit: BudgetFit) -> dict[str, Any]:
@@ -126,7 +127,8 @@ class LatencyBudget:
 
         inp = disc.inputs
         fit = self.fit(disc.spec.to_arch(), inp.weights, inp.fusion_probs, inp.held,
-                       inp.fusion_held, mode or "budget")  # fmt: skip
+                       inp.fusion_held, mode or "budget",
+                       keep_one=inp.selection == "argmax")  # fmt: skip
         summ = self.summary(self.expected_ms(inp.weights, inp.fusion_probs), fit)
         s = disc.spec
         spec = ArchSpec.from_arch(
