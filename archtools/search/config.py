@@ -56,6 +56,15 @@ DEFAULT_STEPS = 30
 DEFAULT_TRAIN_STEPS = 2400
 """Steps of a training run that gives neither ``steps`` nor ``epochs`` (the measured recipe,
 ``reports/train-synthetic.md``)."""
+TRAIN_SIZE_HELP = (
+    "synthetic scenes in the train split (null or 'stream': streamed, never repeated; "
+    "archtools.data.splits)"
+)
+LR_SCHEDULE_HELP = (
+    "the weights' learning rate over the run: constant, onecycle (torch's OneCycleLR: warm-up "
+    "from lr/25, then cosine to lr/25e4) or cosine (warm-up, then cosine to 0); "
+    "archtools.search.schedules.lr_at"
+)
 RESUMABLE_KEYS = frozenset(
     {
         "steps",
@@ -90,8 +99,7 @@ class RunConfig(BaseModel):
     train_size: int | None = Field(
         64,
         ge=1,
-        description="synthetic scenes in the train split (null or 'stream': streamed, never "
-        "repeated; archtools.data.splits)",
+        description=TRAIN_SIZE_HELP,
     )
     val_size: int = Field(32, ge=1, description="synthetic scenes in the validation split")
     val_fraction: float = Field(0.25, gt=0, lt=1, description="folder data: share held out")
@@ -106,9 +114,7 @@ class RunConfig(BaseModel):
     lr_weights: float = Field(1e-3, gt=0, description="the weights' (peak) learning rate")
     lr_schedule: LrScheduleKind = Field(
         "constant",
-        description="the weights' learning rate over the run: constant, onecycle (torch's "
-        "OneCycleLR: warm-up from lr/25, then cosine to lr/25e4) or cosine (warm-up, then "
-        "cosine to 0); archtools.search.schedules.lr_at",
+        description=LR_SCHEDULE_HELP,
     )
     lr_warmup: float = Field(
         0.3, ge=0, lt=1, description="share of the steps spent warming up (onecycle, cosine)"
@@ -342,17 +348,14 @@ class TrainConfig(RunConfig):
     train_size: int | None = Field(
         None,
         ge=1,
-        description="synthetic scenes in the train split (null or 'stream': streamed, never "
-        "repeated; archtools.data.splits)",
+        description=TRAIN_SIZE_HELP,
     )
     val_size: int = Field(200, ge=1, description="synthetic scenes in the validation split")
     batch_size: int = Field(16, ge=1, description="per process")
     lr_weights: float = Field(4e-3, gt=0, description="the weights' (peak) learning rate")
     lr_schedule: LrScheduleKind = Field(
         "onecycle",
-        description="the weights' learning rate over the run: constant, onecycle (torch's "
-        "OneCycleLR: warm-up from lr/25, then cosine to lr/25e4) or cosine (warm-up, then "
-        "cosine to 0); archtools.search.schedules.lr_at",
+        description=LR_SCHEDULE_HELP,
     )
     checkpoint_every: int = Field(200, ge=1)
     compile: bool = Field(
