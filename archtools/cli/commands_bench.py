@@ -292,6 +292,8 @@ def bench_train(
 ) -> None:
     """The training recipe's variants (learning curves), or a bare PyTorch step against ours."""
     import json
+    import shlex
+    import sys
 
     from archtools.bench.train import (
         parse_variants,
@@ -326,6 +328,7 @@ def bench_train(
         checkpoint_every=checkpoint_every, test=test, threads=threads, val_size=val_size,
         extra_runs=tuple(extra_run or ()),
     )  # fmt: skip
+    res["command"] = "archtools " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     files = write_train_report(res, out)
     rows = [[r["variant"], r["test_kp_err_px"], r["test_add_s"], r["s_per_step"]]
             for r in res["results"]]  # fmt: skip
