@@ -52,8 +52,8 @@ def test_two_processes_search_in_sync_and_rank0_writes(tmp_path: Path) -> None:
         assert list(counts.index) == list(range(1, STEPS + 1)) and (counts == per_step).all()
     assert res.stdout.count('"format": "archtools.run/1"') == 1
     assert sorted(p.name for p in run.iterdir()) == sorted(
-        [".lock", "checkpoints", "config.yaml", "final_spec.json", "gates.csv", "run.json",
-         "scalars.csv"]
+        [".lock", "checkpoints", "config.yaml", "final_selection.json", "final_spec.json",
+         "gates.csv", "run.json", "scalars.csv"]
     )  # fmt: skip
     assert [p.name for p in (run / "checkpoints").iterdir()] == ["last.pt"]
     assert load_checkpoint(last_checkpoint_path(run))["step"] == STEPS

@@ -252,9 +252,8 @@ def decide_impl(
             cached_at = None if where is None else str(where)
             measured = dataclasses.replace(measured, cache_file=cached_at)
     if rt.world > 1:
-        got = rt.gather_objects(measured)[0]  # rank 0's verdict, on every rank
-        assert isinstance(got, Probe)
-        measured = got
+        got = rt.gather_objects(measured)[0]  # rank 0's verdict (or none), on every rank
+        measured = got if isinstance(got, Probe) else None
     if measured is None:
         why = (f"auto: nothing measured for this shape, and a run of {total} steps is too "
                f"short to time both (from {PROBE_MIN_STEPS} steps): naive")  # fmt: skip

@@ -29,6 +29,7 @@ Example:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import re
@@ -135,6 +136,12 @@ def _amp_mode(amp: str, device: torch.device) -> str:
     return amp
 
 
+def _destroy_group() -> None:
+    """Destroy the process group at exit (:meth:`Runtime.close` keeps it)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 @dataclass
 class Runtime:
     """Device, AMP and process group of a run.
@@ -179,6 +186,7 @@ class Runtime:
         joined = False
         if world > 1 and not dist.is_initialized():
             dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+            atexit.register(_destroy_group)
             joined = True
         return cls(dev, mode, rank, world, joined)
 
@@ -259,7 +267,13 @@ class Runtime:
         return diff
 
     def close(self) -> None:
-        """Leave the process group this runtime joined."""
+        """Done with this runtime: its ranks meet once more; the process group stays.
+
+        The group this runtime joined is kept for the process's later runs and destroyed at
+        exit: a study's run is a search and then a training in one process, and destroying a
+        group to create the next on the same rendezvous port races (a rank that comes first
+        can join the old store while rank 0 builds the new one: both wait for ever).
+        """
         if self.distributed and dist.is_initialized():
-            dist.destroy_process_group()
+            dist.barrier()
             self.distributed = False
