@@ -105,15 +105,18 @@ def test_report_of_two_runs_with_diff_and_eval(tmp_path: Path, runs: tuple) -> N
     md = files.markdown.read_text(encoding="utf-8")
     for rel in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
         assert (files.markdown.parent / rel).read_bytes().startswith(PNG)
-    for text in (html, md):
+    # HTML escapes as entities, Markdown with backslashes (no entities: issue 28)
+    for text, arrow, bold in ((html, "-&gt;", "&lt;b&gt;synthetic&lt;/b&gt;"),
+                              (md, "->", "\\<b>synthetic\\</b>")):  # fmt: skip
         assert "version torch" in text and "version fvcore" in text and "version archtools" in text
         assert "fvcore" in text and "log10 92.1152" in text
         assert "reported in the FPG-NAS paper" in text and "90.69" in text
-        assert "Diff: run_a-step119 -&gt; run_b-step119" in text
+        assert f"Diff: run_a-step119 {arrow} run_b-step119" in text
         assert "Selection frequency over 2 inputs" in text and "Pose evaluation" in text
         assert "0.615 (mean_object_accuracy)" in text and "records (first 100 of 150)" in text
-        assert "&lt;b&gt;synthetic&lt;/b&gt;" in text and "<b>synthetic" not in text
+        assert bold in text
         assert "Threshold sensitivity" in text and "Per-layer FLOPs" in text
+    assert "<b>synthetic" not in html and "&lt;" not in md and "&gt;" not in md
     assert "resolution (--resolution)" not in html  # the run with a config gives its own
     assert "64x64 (config (config.json))" in html and "64x64 (--resolution)" in html
 
@@ -125,7 +128,7 @@ def test_strings_from_files_are_escaped(tmp_path: Path, runs: tuple) -> None:
     md = files.markdown.read_text(encoding="utf-8")
     c = _check_html(html)
     assert EVIL not in html and EVIL not in md.split("```")[0]
-    assert "&lt;script&gt;" in html and "&lt;script&gt;" in md
+    assert "&lt;script&gt;" in html and "\\<script>" in md and "&lt;" not in md
     assert len(c.images) == 1  # a spec: its architecture drawing only
     assert all(p.name.isascii() and "<" not in p.name for p in files.images)
 

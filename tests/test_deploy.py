@@ -207,7 +207,10 @@ def test_measure_with_parts_and_table(torch_table: LatencyTable) -> None:
                      breakdown=True, table=torch_table)  # fmt: skip
     assert set(m.parts) == {"stem", *(f"layer {i}" for i in range(16)), "fusion attention",
                             "head"}  # fmt: skip
-    assert m.predicted["total"] == pytest.approx(torch_table.predict_ms(_small_spec().to_arch()))
+    # the measurement's figures are rounded to 4 decimals of a millisecond
+    assert m.predicted["total"] == pytest.approx(
+        torch_table.predict_ms(_small_spec().to_arch()), abs=5e-5
+    )
     assert m.rows()[-1][0] == "total (end to end)"
 
 

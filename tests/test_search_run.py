@@ -64,7 +64,9 @@ def test_expected_flops_reach_the_budget(budget_run: Path) -> None:
     scalars = pd.read_csv(budget_run / "scalars.csv")
     assert scalars["flops_mean"].iloc[0] > 1.5 * budget  # it starts far above
     final = summary["final"]["flops_expected_gflops"]
-    assert abs(final - budget) <= 0.01 * budget, (final, budget)
+    # reached: at most 1 % over (the hinge binds) and at most 2 % under (it holds a search at
+    # the budget, it does not push back up from below)
+    assert -0.02 * budget <= final - budget <= 0.01 * budget, (final, budget)
     # row by row the logged hinge is the loss's (SPEC section 8; unit: the budget here)
     hinge = scalars["lambda"] * (scalars["flops_expected"] - budget).clip(lower=0) / budget
     assert (hinge - scalars["loss_flops"]).abs().max() < 1e-6
