@@ -23,6 +23,7 @@ import re
 import socket
 import subprocess
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -118,12 +119,23 @@ def jobs(state: Path) -> dict[int, dict[str, Any]]:
     }
 
 
+_STATE_LOCK = threading.Lock()
+
+
 def set_state(state: Path, task: str, value: str) -> None:
-    """Mark a task (``1000_2``) with a Slurm state."""
+    """Mark a task (``1000_2``) with a Slurm state.
+
+    The array's tasks run in threads: the read-modify-write holds a lock, and the file is
+    replaced whole (written beside, then renamed), so a fake ``sacct`` never reads half of it.
+    """
     jid = int(task.split("_")[0])
-    job = jobs(state)[jid]
-    job["states"][task] = value
-    (state / f"job_{jid}.json").write_text(json.dumps(job))
+    with _STATE_LOCK:
+        job = jobs(state)[jid]
+        job["states"][task] = value
+        path = state / f"job_{jid}.json"
+        tmp = path.with_suffix(f".{threading.get_ident()}.tmp")
+        tmp.write_text(json.dumps(job))
+        os.replace(tmp, path)
 
 
 def _expand(path: str, jid: int, index: int | None) -> str:
