@@ -41,24 +41,34 @@ def to_flops(value: float, where: str) -> int:
     return round(value * GFLOP)
 
 
-def latency_costs(
-    budget_ms: float | None, table: Path | None, h: int, w: int, k: int
-) -> SpaceCosts | None:
-    """The latency table's cost table for ``--budget-ms`` (None without it), checked here."""
+def latency_budget(
+    budget_ms: float | None,
+    table: Path | None,
+    h: int,
+    w: int,
+    k: int,
+    *,
+    flops_given: bool = False,
+) -> tuple[SpaceCosts, int] | None:
+    """``--budget-ms`` with ``--latency-table``: the table's cost table and the budget in its
+    integer nanoseconds (None without them), checked here; ``flops_given``: a FLOPs budget
+    was given too (refused)."""
     if budget_ms is None and table is None:
         return None
+    if flops_given:
+        raise ArchtoolsError("give --budget-gflops or --budget-ms, not both", where="--budget-ms")
     if budget_ms is None or table is None:
         raise ArchtoolsError("--budget-ms and --latency-table go together",
                              where="--budget-ms" if budget_ms is None else "--latency-table")
     if not budget_ms > 0:
         raise ArchtoolsError(f"must be > 0 ms, got {budget_ms}", where="--budget-ms")
-    from archtools.flops.latency_table import LatencyTable
+    from archtools.flops.latency_table import NS_PER_MS, LatencyTable
     from archtools.flops.machine import machine_info
 
     lut = LatencyTable.load(str(table))
     lut.check_resolution(h, w, k)
     lut.check_machine(machine_info(lut.backend, lut.threads))
-    return lut.to_costs()
+    return lut.to_costs(), round(budget_ms * NS_PER_MS)
 
 
 @app.command("count")
@@ -84,14 +94,11 @@ def count(
     from archtools.budget.report import count_summary, count_table
 
     h, w, k = resolve_resolution(resolution, preset)
-    if budget_ms is not None or latency_table is not None:
-        if budget_gflops is not None or min_gflops is not None:
-            raise ArchtoolsError("give --budget-gflops or --budget-ms, not both",
-                                 where="--budget-ms")  # fmt: skip
-        costs = latency_costs(budget_ms, latency_table, h, w, k)
-        assert budget_ms is not None
-        c = count_under_budget(None, round(budget_ms * 1e6), h, w, k, rel_width=rel_width,
-                               costs=costs)  # fmt: skip
+    flops_given = budget_gflops is not None or min_gflops is not None
+    lat = latency_budget(budget_ms, latency_table, h, w, k, flops_given=flops_given)
+    if lat is not None:
+        costs, budget_ns = lat
+        c = count_under_budget(None, budget_ns, h, w, k, rel_width=rel_width, costs=costs)
         cols, rows = count_table(c)
         summary = [("window", f"latency <= {budget_ms:g} ms (table {latency_table})"),
                    *count_summary(c, h, w, k)[1:-1],

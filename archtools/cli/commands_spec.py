@@ -159,16 +159,15 @@ def sample(
     if seed < 0:
         raise ArchtoolsError(f"must be >= 0, got {seed}", where="--seed")
     h, w, k = _shape(resolution, preset, keypoints)
-    if budget_ms is not None or latency_table is not None:
-        from archtools.budget import sample_specs_under_budget
-        from archtools.cli.commands_budget import latency_costs
+    from archtools.cli.commands_budget import latency_budget
 
-        if budget_gflops is not None or min_gflops is not None:
-            raise ArchtoolsError("give --budget-gflops or --budget-ms, not both",
-                                 where="--budget-ms")  # fmt: skip
-        costs = latency_costs(budget_ms, latency_table, h, w, k)
-        assert budget_ms is not None
-        specs = sample_specs_under_budget(n, seed, h, w, k, round(budget_ms * 1e6), costs=costs)
+    flops_given = budget_gflops is not None or min_gflops is not None
+    lat = latency_budget(budget_ms, latency_table, h, w, k, flops_given=flops_given)
+    if lat is not None:
+        from archtools.budget import sample_specs_under_budget
+
+        costs, budget_ns = lat
+        specs = sample_specs_under_budget(n, seed, h, w, k, budget_ns, costs=costs)
     elif budget_gflops is None:
         if min_gflops is not None:
             raise ArchtoolsError("needs --budget-gflops (the upper end)", where="--min-gflops")
