@@ -611,6 +611,30 @@ def proof_archs(seed: int = 7) -> list[Arch]:
     return [Arch(a.masks, k) for k, a in enumerate(archs)]
 
 
+def whole_network_archs(seed: int = 7) -> list[Arch]:
+    """The whole networks the live dialect proofs count, one per fusion.
+
+    The first of :func:`proof_archs` as sampled (about 10 candidates per layer, fusion 0), then
+    one network per other fusion with one candidate per layer, taken in turn through the 19
+    candidates (48 layer slots: every candidate occurs on some layer, stride-2 and identity
+    ones among them). A sampled network takes a counter about 12 times as long as a
+    one-candidate one, and the parts are proved one by one elsewhere; the three thin networks
+    prove each fusion composed with a whole network. (:func:`proof_archs` stays the recorded
+    thop 0.1.1 cases'.)
+
+    Example:
+        >>> archs = whole_network_archs()
+        >>> [a.fusion for a in archs], [bin(m).count("1") for m in archs[1].masks][:4]
+        ([0, 1, 2, 3], [1, 1, 1, 1])
+    """
+    n = len(CANDIDATE_NAMES)
+    thin = [
+        Arch(tuple(1 << (((k - 1) * NUM_LAYERS + i) % n) for i in range(NUM_LAYERS)), k)
+        for k in range(1, len(FUSION_NAMES))
+    ]
+    return [proof_archs(seed)[0], *thin]
+
+
 def verify_dialect_supernet(
     dialect: str,
     height: int,

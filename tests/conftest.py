@@ -106,9 +106,10 @@ def all_candidates_network() -> Any:
 
 @pytest.fixture(scope="session")
 def proof_networks() -> list[tuple[Any, Any]]:
-    """``(arch, network)`` for each of :func:`archtools.verify.proof_archs` (one per fusion)."""
+    """``(arch, network)`` for each of :func:`archtools.verify.whole_network_archs` (one per
+    fusion)."""
     from archtools.flops.tables import DEFAULT_KEYPOINTS
     from archtools.nn import build_network
-    from archtools.verify import proof_archs
+    from archtools.verify import whole_network_archs
 
-    return [(a, build_network(a, keypoints=DEFAULT_KEYPOINTS)) for a in proof_archs()]
+    return [(a, build_network(a, keypoints=DEFAULT_KEYPOINTS)) for a in whole_network_archs()]

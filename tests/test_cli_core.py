@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from archtools.cli.main import app
 from archtools.flops import arch_cost
-from archtools.space import SearchSpace
+from archtools.space import Arch, SearchSpace
 from archtools.spec import ArchSpec, save_spec
 
 runner = CliRunner()
@@ -80,8 +80,13 @@ def test_flops_resolution_and_fma2(spec_file: Path) -> None:
     assert data["total_flops"] == arch_cost(arch, 200, 328, convention="fma2").total_flops
 
 
-def test_flops_verify_passes(spec_file: Path) -> None:
-    res = runner.invoke(app, ["flops", str(spec_file), "--verify", "--format", "json"])
+def test_flops_verify_passes(tmp_path: Path) -> None:
+    # a two-candidate-per-layer spec: fvcore's trace costs per module called, and what this
+    # checks is the command's path (every candidate against fvcore: tests/test_verify.py)
+    arch = Arch(tuple(0b11 << (i % 17) for i in range(16)), 2)
+    path = tmp_path / "spec.json"
+    save_spec(ArchSpec.from_arch(arch, name="t", height=96, width=128, keypoints=9), path)
+    res = runner.invoke(app, ["flops", str(path), "--verify", "--format", "json"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output)["verify"]["ok"] is True
 

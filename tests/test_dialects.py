@@ -29,11 +29,11 @@ from archtools.verify import (
     PROOF_LAYERS,
     PROOF_TRAIN_SIZES,
     TOOL_OF,
-    proof_archs,
     tool_count,
     verify_dialect,
     verify_dialect_arch,
     verify_dialect_supernet,
+    whole_network_archs,
 )
 
 PACKAGE = {
@@ -107,7 +107,7 @@ def test_whole_networks_one_per_fusion(
     dialect: str, proof_networks: list[tuple[Arch, Network]]
 ) -> None:
     _need(dialect)
-    assert [a for a, _ in proof_networks] == proof_archs()
+    assert [a for a, _ in proof_networks] == whole_network_archs()
     for arch, net in proof_networks:
         check = verify_dialect_arch(dialect, arch, *PROOF_EVAL_SIZES[1], network=net)
         assert check.ok, check
