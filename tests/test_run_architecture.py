@@ -118,6 +118,30 @@ def test_train_and_eval_take_a_run_directory(runs: tuple[Path, Path], tmp_path: 
     r = _ok(["eval", str(c), "--random-init", "-d", str(tmp_path / "syn"), "--format", "json"])
     assert json.loads(r.stdout)["settings"]["compact_id"] == final.compact_id()
     assert "final_spec.json" in r.stderr
+    # a training run directory is not a search's: refused as eval and flops refuse it (no trace)
+    r = runner.invoke(app, ["export", str(tmp_path / "t"), "-o", str(tmp_path / "t.pt")])
+    assert isinstance(r.exception, ArchtoolsError)  # exit code 2 from main
+    assert "no gates.parquet or gates.csv" in str(r.exception)
+    assert not (tmp_path / "t.pt").exists()
+
+
+def test_export_and_latency_measure_take_a_run_directory(
+    runs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """export and latency measure read a run as every other command does (issue 25)."""
+    c, _ = runs
+    final = load_spec(c / "final_spec.json")
+    step2 = discretize(read_trace(c), 0.5, 2).compact_id()
+    assert step2 != final.compact_id()  # the fit matters: --step is seen to be honoured
+    for extra, want, said in (([], final.compact_id(), "final_spec.json"),
+                              (["--step", "2"], step2, "trace step 2")):  # fmt: skip
+        out = tmp_path / f"net{len(extra)}.pt"  # TorchScript: checked against eager, no onnx
+        r = _ok(["export", str(c), "-o", str(out), *extra, "--format", "json"])
+        assert json.loads(r.stdout)["metadata"]["archtools.compact_id"] == want
+        assert said in r.stderr and out.is_file()
+        r = _ok(["latency", "measure", str(c), "--backend", "torch", "--warmup", "0", "--runs",
+                 "2", "--min-runs", "1", "--max-seconds", "0.01", *extra, "--format", "json"])
+        assert json.loads(r.stdout)["compact_id"] == want and said in r.stderr
 
 
 def test_discretize_run_reproduces_the_final_spec(runs: tuple[Path, Path]) -> None:

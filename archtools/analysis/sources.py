@@ -2,10 +2,11 @@
 
 One rule for "the architecture of a run" (:func:`run_architecture`), shared by every command
 that takes a run directory (``diff``, ``report``, ``graph``, ``plot arch``, ``flops``, ``train``,
-``eval``, ``export``): the run's ``final_spec.json`` (the trainer's architecture, fitted to the
-budget) when it has one; a step of its trace, thresholded and *not* fitted, when ``step`` or
-``threshold`` asks for one, or when the run has no final spec (a run still going). The
-description returned says which, for the command to print. A spec file is read as it is.
+``eval``, ``export``, ``latency measure``): the run's ``final_spec.json`` (the trainer's
+architecture, fitted to the budget) when it has one; a step of its trace, thresholded and *not*
+fitted, when ``step`` or ``threshold`` asks for one, or when the run has no final spec (a run
+still going). The description returned says which, for the command to print. A spec file is
+read as it is.
 
 Example:
     >>> import tempfile, pathlib

@@ -11,7 +11,13 @@ from pathlib import Path
 
 import typer
 
-from archtools.cli.common import FORMAT_OPTION, PRESET_HELP, RESOLUTION_HELP
+from archtools.cli.common import (
+    ARCH_STEP_OPTION,
+    FORMAT_OPTION,
+    PRESET_HELP,
+    RESOLUTION_HELP,
+    architecture,
+)
 from archtools.cli.output import Format, Output, Table, emit, say
 from archtools.errors import ArchtoolsError
 
@@ -34,6 +40,9 @@ CLOCK_OPTION = typer.Option(
     "wall", "--clock", help="wall (elapsed) or cpu (the calling thread's CPU time: leaves out "
     "preemption on a loaded machine; the computation itself with --threads 1).",
 )  # fmt: skip
+SPEC_HELP = (
+    "Spec JSON or a search's run directory (its final_spec.json; --step: a trace step, unfitted)."
+)
 SECONDS_OPTION = typer.Option(
     2.0, "--max-seconds", help="Stop timing after this many seconds (once --min-runs ran)."
 )
@@ -53,7 +62,7 @@ def _backend(backend: str | None) -> str:
 
 @app.command("export")
 def export(
-    spec: Path = typer.Argument(..., help="Discrete-architecture spec (archtools.arch/1 JSON)."),
+    spec: Path = typer.Argument(..., help=SPEC_HELP, show_default=False),
     out: Path = typer.Option(..., "--out", "-o", help="File to write (e.g. net.onnx)."),
     to: str | None = typer.Option(
         None, "--to", help="onnx or torchscript (default: from the file's suffix: .pt, .ts or "
@@ -77,13 +86,13 @@ def export(
     ),
     opset: int = typer.Option(18, "--opset", help="ONNX opset (>= 17)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the init and of the check input."),
+    step: int | None = ARCH_STEP_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Export a spec's network to ONNX (or TorchScript), checked against PyTorch."""
     from archtools.deploy.export import export_spec
-    from archtools.spec import load_spec
 
-    sp = load_spec(spec)
+    sp = architecture(spec, step)
     h, w = _resolution(resolution)
     fmt_ = to or ("torchscript" if out.suffix in (".pt", ".ts", ".torchscript") else "onnx")
     if check and fmt_ == "onnx":
@@ -128,7 +137,7 @@ def _progress(enabled: bool) -> tuple[object, object]:
 
 @latency_app.command("measure")
 def measure(
-    spec: Path = typer.Argument(..., help="Discrete-architecture spec (archtools.arch/1 JSON)."),
+    spec: Path = typer.Argument(..., help=SPEC_HELP, show_default=False),
     backend: str | None = typer.Option(None, "--backend", "-b", help=BACKEND_HELP),
     threads: int = THREADS_OPTION,
     batch_size: int = typer.Option(1, "--batch-size", help="Batch (default 1)."),
@@ -145,14 +154,14 @@ def measure(
         None, "--table", help="Latency table (lut.json): print its prediction beside."
     ),
     clock: str = CLOCK_OPTION,
+    step: int | None = ARCH_STEP_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """End-to-end latency of a spec's network (median / p90 / std, machine line)."""
     from archtools.deploy.latency import measure_spec
     from archtools.flops.latency_table import LatencyTable
-    from archtools.spec import load_spec
 
-    sp = load_spec(spec)
+    sp = architecture(spec, step)
     h, w = _resolution(resolution)
     lut = None if table is None else LatencyTable.load(str(table))
     m = measure_spec(
