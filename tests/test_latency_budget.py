@@ -1,5 +1,6 @@
 """A latency-budgeted search at 32x32: the hinge on the table's expected latency, the fit against
-the table, expected / thresholded / fitted ms in run.json and the final spec; config errors."""
+the table, expected / thresholded / fitted ms in run.json and the final spec; config errors;
+``discretize RUN`` of such a search gives its final spec (the same latency fit)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from archtools.deploy.latency import Protocol
 from archtools.deploy.table import build_table
 from archtools.errors import ArchtoolsError
-from archtools.flops.latency_table import LatencyTable
+from archtools.flops.latency_table import ForeignTableWarning, LatencyTable
 from archtools.search.config import build_search_config
 from archtools.search.latency import LatencyBudget
 from archtools.search.trainer import run_search
@@ -131,3 +132,94 @@ def test_cli_count_and_sample_budget_ms(lut: Path, capsys: pytest.CaptureFixture
     with pytest.raises(SystemExit) as exc:
         main(["space", "count", "--budget-ms", "1", "-r", "32x32"])
     assert exc.value.code == 2 and "--latency-table" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def synthetic_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2-step latency-budgeted search on a synthetic table, its budget low enough to fit."""
+    root = tmp_path_factory.mktemp("latrun")
+    table = LatencyTable.synthetic(32, 32, 9)
+    table.save(str(root / "lut.json"))
+    lo = table.predict_ms(Arch((_mask(["skip"]),) * 16, 0))
+    hi = table.predict_ms(Arch((_mask(HELD),) * 16, 0))
+    cfg = {**TINY, "steps": 2, "checkpoint_every": 2, "budget_ms": lo + 0.3 * (hi - lo),
+           "latency_table": str(root / "lut.json")}  # fmt: skip
+    with pytest.warns(ForeignTableWarning):  # a synthetic table is nobody's machine
+        run_search(build_search_config(cfg), root / "run")
+    return root / "run"
+
+
+def test_discretize_of_a_latency_budgeted_search_is_its_final_spec(synthetic_run: Path) -> None:
+    from typer.testing import CliRunner
+
+    from archtools.analysis.final import read_selection
+    from archtools.cli.main import app
+
+    run = synthetic_run
+    final = load_spec(run / "final_spec.json")
+    fit = final.meta["fit"]
+    assert fit["unit"] == "ms" and fit["removed"] > 0  # the latency fit changed the architecture
+    sel = read_selection(run)
+    assert sel is not None and sel.budget_ms == fit["budget_ms"] == final.meta["budget_ms"]
+    assert sel.latency_table == fit["latency_table"] == str(run.parent / "lut.json")
+    r = CliRunner().invoke(app, ["discretize", str(run), "--format", "json"])
+    assert r.exit_code == 0, r.output
+    got = parse_spec(json.loads(r.stdout))
+    assert got.compact_id() == final.compact_id() and got.meta["fit"] == fit
+    r = CliRunner().invoke(app, ["discretize", str(run)])
+    assert r.exit_code == 0, r.output
+    for row in ("budget ms", "expected ms", "thresholded ms", "fitted ms"):
+        assert row in r.stdout
+    assert f"{fit['fitted_ms']:.4f}" in r.stdout and "GFLOPs" in r.stdout
+
+
+def test_discretize_a_trace_step_of_a_latency_budgeted_search(synthetic_run: Path) -> None:
+    # a trace step is fitted to the search's latency budget too, not to a GFLOPs default
+    from typer.testing import CliRunner
+
+    from archtools.cli.main import app
+
+    budget = load_spec(synthetic_run / "final_spec.json").meta["budget_ms"]
+    r = CliRunner().invoke(app, ["discretize", str(synthetic_run), "--step", "1", "-f", "json"])
+    assert r.exit_code == 0, r.output
+    got = parse_spec(json.loads(r.stdout))
+    fit = got.meta["fit"]
+    assert fit["unit"] == "ms" and fit["budget_ms"] == budget == got.meta["budget_ms"]
+    table = LatencyTable.load(fit["latency_table"])
+    assert table.predict_ms(got.to_arch()) == pytest.approx(fit["fitted_ms"], abs=1e-3)
+    assert fit["meets_budget"] == (fit["fitted_ms"] <= budget)
+
+
+@pytest.mark.parametrize("damage", ["missing", "garbage"])
+def test_discretize_names_an_unreadable_latency_table(
+    synthetic_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    import shutil
+
+    from archtools.analysis.final import FINAL_SELECTION_NAME
+    from archtools.cli.main import main
+
+    run = tmp_path / "run"
+    shutil.copytree(synthetic_run, run, ignore=shutil.ignore_patterns("checkpoints"))
+    lut = tmp_path / "gone.json"
+    if damage == "garbage":
+        lut.write_text("{not json")
+    d = json.loads((run / FINAL_SELECTION_NAME).read_text())
+    d["latency_table"] = str(lut)
+    (run / FINAL_SELECTION_NAME).write_text(json.dumps(d))
+    with pytest.raises(SystemExit) as exc:
+        main(["discretize", str(run)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and str(lut) in err and "latency table" in err
+    assert len(err.strip().splitlines()) == 1, err  # one line, no traceback
+
+
+def test_a_final_selection_without_latency_keys_still_loads(synthetic_run: Path) -> None:
+    from archtools.analysis.final import FINAL_SELECTION_NAME, SelectionInputs
+
+    d = json.loads((synthetic_run / FINAL_SELECTION_NAME).read_text())
+    old = {k: v for k, v in d.items() if k not in ("budget_ms", "latency_table")}
+    sel = SelectionInputs.from_dict(old)
+    assert sel.budget_ms is None and sel.latency_table is None
+    with pytest.raises(ArchtoolsError, match="latency_table"):
+        SelectionInputs.from_dict({**old, "budget_ms": 1.0})

@@ -28,8 +28,9 @@ from typing import Any, Final
 import numpy as np
 
 from archtools.analysis.costs import GFLOP, discrete_flops, expected_gflops
-from archtools.analysis.final import FINAL_SELECTION_NAME, SelectionInputs, decide, fit_summary
+from archtools.analysis.final import FINAL_SELECTION_NAME, SelectionInputs, decide, read_selection
 from archtools.analysis.trace import Trace
+from archtools.budget.latency import LatencyBudget
 from archtools.errors import ArchtoolsError, unknown_name
 from archtools.space.arch import Arch
 from archtools.space.selection import (
@@ -165,9 +166,7 @@ def discretize(
     )
 
 
-def discretize_final(
-    trace: Trace, inputs: SelectionInputs, *, name: str | None = None
-) -> ArchSpec:
+def discretize_final(trace: Trace, inputs: SelectionInputs, *, name: str | None = None) -> ArchSpec:
     """The run's final architecture, decided again from its recorded inputs (the trainer's
     ``final_selection.json``, :mod:`archtools.analysis.final`): ``final_spec.json``'s.
 
@@ -177,7 +176,11 @@ def discretize_final(
         name: the spec's name (default: ``final_spec.json``'s, else ``<run>-final``).
 
     Returns:
-        The fitted spec; ``meta`` as :func:`discretize`'s, with ``fit`` beside it.
+        The fitted spec; ``meta`` as :func:`discretize`'s, with ``fit`` beside it (in ms, with
+        ``budget_ms``, for a latency-budgeted search: the fit against its latency table).
+
+    Raises:
+        ArchtoolsError: a latency-budgeted search whose table is missing or unreadable.
     """
     info = trace.info
     made = decide(inputs, info.height, info.width, info.keypoints)
@@ -207,8 +210,10 @@ def discretize_final(
         "expected_gflops": made.expected_gflops,
         "resolution_source": info.resolution_source,
     }
+    if inputs.budget_ms is not None:
+        meta["budget_ms"] = inputs.budget_ms
     if made.fit is not None:
-        meta["fit"] = fit_summary(made.expected_gflops, made.fit)
+        meta["fit"] = made.summary()
     if name is None:  # the trainer's spec's name, when it is there
         final = info.final_spec_path
         name = load_spec(final).name if final is not None else f"{trace.name}-final"
@@ -220,3 +225,46 @@ def discretize_final(
         keypoints=info.keypoints,
         meta=meta,
     )
+
+
+def trace_latency_budget(trace: Trace) -> LatencyBudget | None:
+    """The latency budget a search ran under, None for a FLOPs-budgeted one.
+
+    The budget is the config's ``budget_ms``; the table, the path ``final_selection.json``
+    recorded (absolute), else the config's ``latency_table`` as typed.
+
+    Raises:
+        ArchtoolsError: ``budget_ms`` without a table, or a table missing or unreadable.
+    """
+    cfg = trace.info.config
+    ms = cfg.get("budget_ms")
+    if ms is None:
+        return None
+    path = None
+    if trace.info.run_dir is not None:
+        sel = read_selection(trace.info.run_dir)
+        path = sel.latency_table if sel is not None else None
+    path = path or cfg.get("latency_table")
+    where = str(trace.info.config_path or "the run's config")
+    if not isinstance(path, str) or not path:
+        raise ArchtoolsError("budget_ms without a latency_table", f"{where}: latency_table")
+    info = trace.info
+    return LatencyBudget.recorded(path, float(ms), info.height, info.width, info.keypoints, where)
+
+
+def fit_step_to_latency(
+    spec: ArchSpec, trace: Trace, index: int, latency: LatencyBudget, mode: str
+) -> ArchSpec:
+    """A trace step's discretised ``spec`` fitted to the search's latency budget.
+
+    The fit of :meth:`LatencyBudget.fit` on the step's weights; ``meta["fit"]`` in ms
+    (:meth:`LatencyBudget.summary`) and ``meta["budget_ms"]``, as the trainer's final spec has.
+    """
+    w, p = trace.weights[index], trace.fusion[index]
+    fit = latency.fit(spec.to_arch(), w, p, trace.held, trace.fusion_held, mode,
+                      keep_one=spec.meta.get("mode") == "argmax")  # fmt: skip
+    meta = {**spec.meta, "fit": latency.summary(latency.expected_ms(w, p), fit),
+            "budget_ms": latency.budget_ms}  # fmt: skip
+    return ArchSpec.from_arch(fit.arch, name=spec.name, height=spec.input.height,
+                              width=spec.input.width, keypoints=spec.keypoints,
+                              meta=meta)  # fmt: skip

@@ -5,8 +5,9 @@ trace does not hold (a trace row holds the weights that its step's update starte
 the search writes the inputs of its final selection beside ``final_spec.json``, as
 ``final_selection.json``: the candidate weights and fusion probabilities (the float32 values
 the trainer decided from, written exactly), the held masks, the rule (selection, threshold),
-the fit and the budget. :func:`decide` is the one decision both the trainer and
-``archtools discretize RUN`` make from them, so the two agree, fusion included.
+the fit and the budget: in GFLOPs, or in ms with the latency table's path (a latency-budgeted
+search, :mod:`archtools.budget.latency`). :func:`decide` is the one decision both the trainer and
+``archtools discretize RUN`` make from them, so the two agree, fusion and fit included.
 
 Example:
     >>> import numpy as np
@@ -29,6 +30,7 @@ from typing import Any, Final
 import numpy as np
 
 from archtools.budget.fit import BudgetFit, fit_to_budget
+from archtools.budget.latency import LatencyBudget
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, GFLOP, expected_flops, space_costs
 from archtools.io import atomic_write_text
@@ -57,6 +59,8 @@ class SelectionInputs:
         fit: the fit mode (``budget``, ``fill``, ``none``; None: ``budget`` with a budget).
         budget_gflops: the budget (None: no fit).
         convention: the FLOPs convention of the budget.
+        budget_ms: a latency budget instead (None: none; files written before it had none).
+        latency_table: the path of the latency table of ``budget_ms``.
     """
 
     weights: np.ndarray
@@ -69,6 +73,8 @@ class SelectionInputs:
     fit: str | None = None
     budget_gflops: float | None = None
     convention: str = DEFAULT_CONVENTION
+    budget_ms: float | None = None
+    latency_table: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The JSON object (floats as Python writes them: they read back bit for bit)."""
@@ -80,6 +86,8 @@ class SelectionInputs:
             "fit": self.fit,
             "budget_gflops": self.budget_gflops,
             "convention": self.convention,
+            "budget_ms": self.budget_ms,
+            "latency_table": self.latency_table,
             "weights": [[float(x) for x in row] for row in self.weights],
             "fusion_probs": [float(x) for x in self.fusion_probs],
             "held": [[int(x) for x in row] for row in self.held],
@@ -108,7 +116,11 @@ class SelectionInputs:
                     f"expected shape {shape}, got {a.shape}", where=f"{where}: {key}"
                 )
             arrays[key] = a
-        budget = d.get("budget_gflops")
+        budget, ms, table = d.get("budget_gflops"), d.get("budget_ms"), d.get("latency_table")
+        if ms is not None and not isinstance(table, str):
+            raise ArchtoolsError(
+                "budget_ms without the path of its table", f"{where}: latency_table"
+            )
         return cls(
             arrays["weights"],
             arrays["fusion_probs"],
@@ -120,6 +132,8 @@ class SelectionInputs:
             fit=d.get("fit"),
             budget_gflops=None if budget is None else float(budget),
             convention=str(d.get("convention", DEFAULT_CONVENTION)),
+            budget_ms=None if ms is None else float(ms),
+            latency_table=table if ms is not None else None,
         )
 
     def write(self, run_dir: str | os.PathLike[str]) -> Path:
@@ -153,36 +167,70 @@ class Decision:
         thresholded: the selection rule's architecture.
         arch: the fitted one (``thresholded`` without a budget).
         expected_gflops: the expected GFLOPs of the weights (fusion at its probabilities).
-        fit: the fit (None without a budget).
+        fit: the fit (None without a budget; in ns against the table with a latency budget).
+        latency: the latency budget the fit is to (None: a FLOPs budget, or none).
+        expected_ms: the expected latency of the weights (with ``latency``).
     """
 
     thresholded: Arch
     arch: Arch
     expected_gflops: float
     fit: BudgetFit | None
+    latency: LatencyBudget | None = None
+    expected_ms: float | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """``meta["fit"]``: expected, thresholded and fitted GFLOPs (:func:`fit_summary`), or
+        ms with a latency budget (:meth:`LatencyBudget.summary`)."""
+        if self.latency is not None and self.fit is not None and self.expected_ms is not None:
+            return self.latency.summary(self.expected_ms, self.fit)
+        return fit_summary(self.expected_gflops, self.fit)
 
 
-def decide(inputs: SelectionInputs, height: int, width: int, keypoints: int) -> Decision:
+def decide(
+    inputs: SelectionInputs,
+    height: int,
+    width: int,
+    keypoints: int,
+    latency: LatencyBudget | None = None,
+) -> Decision:
     """The selection rule on the inputs, then the fit to their budget (the trainer's decision).
+
+    With ``budget_ms`` the fit is against the latency table (:meth:`LatencyBudget.fit`), else
+    against ``budget_gflops`` in the convention's FLOPs.
 
     Args:
         inputs: the recorded inputs.
         height, width: the search resolution.
         keypoints: K.
+        latency: the latency budget, already read (the trainer's); default: read from
+            ``inputs.latency_table``.
+
+    Raises:
+        ArchtoolsError: the latency table is missing, unreadable or of another resolution.
     """
     w, p = inputs.weights.astype(np.float64), inputs.fusion_probs.astype(np.float64)
     sel = select(w, inputs.threshold, inputs.selection, inputs.held)
     arch = Arch(tuple(mask_ints(sel)), int(fusion_choice(p, inputs.fusion_held)))
     costs = space_costs(height, width, keypoints, inputs.convention)
     expected = float(expected_flops(costs, w, p)) / GFLOP
-    fit = None
-    if inputs.budget_gflops is not None:
+    fit, expected_ms = None, None
+    mode, keep_one = inputs.fit or "budget", inputs.selection == "argmax"
+    if inputs.budget_ms is not None:
+        if latency is None:
+            assert inputs.latency_table is not None  # from_dict refuses one without the other
+            latency = LatencyBudget.recorded(inputs.latency_table, inputs.budget_ms, height,
+                                             width, keypoints, FINAL_SELECTION_NAME)  # fmt: skip
+        fit = latency.fit(arch, w, p, inputs.held, inputs.fusion_held, mode, keep_one)
+        expected_ms = latency.expected_ms(w, p)
+    elif inputs.budget_gflops is not None:
         fit = fit_to_budget(
             arch, w, p, int(np.floor(inputs.budget_gflops * GFLOP)), costs,
-            held=inputs.held, fusion_held=inputs.fusion_held, mode=inputs.fit or "budget",
-            keep_one=inputs.selection == "argmax",
+            held=inputs.held, fusion_held=inputs.fusion_held, mode=mode, keep_one=keep_one,
         )  # fmt: skip
-    return Decision(arch, fit.arch if fit is not None else arch, expected, fit)
+    latency = latency if inputs.budget_ms is not None else None
+    arch_fit = fit.arch if fit is not None else arch
+    return Decision(arch, arch_fit, expected, fit, latency, expected_ms)
 
 
 def fit_summary(expected_gflops: float, fit: BudgetFit | None) -> dict[str, Any]:

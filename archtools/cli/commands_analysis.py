@@ -83,6 +83,24 @@ def trace_summary(
         _notes(t)
 
 
+def _fit_rows(meta: dict[str, Any], budget: float | None, fit: str) -> list[tuple[str, str]]:
+    """Budget, expected, thresholded and fitted: GFLOPs, or ms against a latency table."""
+    f = meta["fit"]
+    if f.get("unit") == "ms":  # a latency budget (archtools.budget.latency)
+        unit, b, digits = "ms", float(f["budget_ms"]), 4
+        vals = {k: f[f"{k}_ms"] for k in ("expected", "thresholded", "fitted")}
+        head = f"{b:.4f} (fit: {fit}; latency table {f.get('latency_table')})"
+    else:
+        assert budget is not None  # a fit is made only to a budget
+        unit, b, digits = "GFLOPs", budget, 5
+        vals = {"expected": meta["expected_gflops"],
+                **{k: f[f"{k}_gflops"] for k in ("thresholded", "fitted")}}  # fmt: skip
+        head = f"{b:.5f} (fit: {fit})"
+    return [(f"budget {unit}", head)] + [
+        (f"{k} {unit}", f"{v:.{digits}f} ({(v - b) / b:+.2%})") for k, v in vals.items()
+    ]
+
+
 @app.command("discretize")
 def discretize_cmd(
     run: Path = typer.Argument(..., help=RUN_HELP, show_default=False),
@@ -120,7 +138,8 @@ def discretize_cmd(
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Discretise a run into a spec (weight >= threshold; empty layer keeps its largest), fitted
-    to the run's budget; expected, thresholded and fitted GFLOPs shown side by side.
+    to the run's budget; expected, thresholded and fitted GFLOPs (ms against the latency table,
+    for a latency-budgeted search) shown side by side.
 
     Without --step, --threshold, --mode or --gate, a search's final selection
     (final_selection.json: the weights after its last architecture update) is decided again:
@@ -130,7 +149,12 @@ def discretize_cmd(
     """
     import dataclasses
 
-    from archtools.analysis.discrete import discretize, discretize_final
+    from archtools.analysis.discrete import (
+        discretize,
+        discretize_final,
+        fit_step_to_latency,
+        trace_latency_budget,
+    )
     from archtools.analysis.final import FINAL_SELECTION_NAME, read_selection
     from archtools.analysis.report_tables import spec_layer_table
     from archtools.budget.fit import fit_spec
@@ -150,7 +174,10 @@ def discretize_cmd(
                           name=name)  # fmt: skip
         budget, i, fit = spec.meta["budget_gflops"], t.step_index(step), fit or "budget"
         source = f"trace step {spec.meta['step']} (the weights before its architecture update)"
-        if budget is not None:
+        latency = trace_latency_budget(t)
+        if latency is not None:  # a latency-budgeted search: its fit, against its table
+            spec = fit_step_to_latency(spec, t, i, latency, fit)
+        elif budget is not None:
             held = {"held": t.held, "fusion_held": t.fusion_held, "mode": fit,
                     "keep_one": spec.meta.get("mode") == "argmax"}  # fmt: skip
             spec, _ = fit_spec(spec, t.weights[i], t.fusion[i], budget, t.costs(), **held)
@@ -169,11 +196,11 @@ def discretize_cmd(
         ("GFLOPs", f"{meta['gflops']:.4f} (expected {meta['expected_gflops']:.4f})"),
     ]
     if "fit" in meta:  # side by side with their gaps to the budget
-        gflops = {"expected": meta["expected_gflops"], **{k: meta["fit"][f"{k}_gflops"]
-                  for k in ("thresholded", "fitted")}}  # fmt: skip
-        summary[-1:] = [("budget GFLOPs", f"{budget:.5f} (fit: {fit})")] + [
-            (f"{k} GFLOPs", f"{v:.5f} ({(v - budget) / budget:+.2%})") for k, v in gflops.items()
-        ]
+        rows = _fit_rows(meta, budget, fit)
+        if meta["fit"].get("unit") == "ms":  # a latency budget: the GFLOPs row stays
+            summary += rows
+        else:
+            summary[-1:] = rows
     summary += [
         ("input", f"{spec.input.height}x{spec.input.width} ({meta['resolution_source']})"),
     ]

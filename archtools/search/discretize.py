@@ -11,7 +11,8 @@ the provenance in ``meta``.
 With a budget, the thresholded architecture is then fitted to it (``fit: budget``, the
 default; :func:`archtools.budget.fit.fit_to_budget`, exact with the analytic tables): the
 spec is the fitted one and ``meta["fit"]`` holds the expected, thresholded and fitted GFLOPs
-side by side with their gaps to the budget (:class:`Discretization`).
+side by side with their gaps to the budget (:class:`Discretization`); with a latency budget
+(:class:`~archtools.budget.latency.LatencyBudget`), the same in ms against its table.
 
 Example:
     >>> import numpy as np
@@ -31,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from archtools.analysis.final import SelectionInputs, decide, fit_summary
+from archtools.analysis.final import Decision, SelectionInputs, decide, fit_summary
 from archtools.budget.fit import BudgetFit
+from archtools.budget.latency import LatencyBudget
 from archtools.errors import ArchtoolsError
 from archtools.flops import DEFAULT_CONVENTION, space_costs
 from archtools.space.arch import Arch
@@ -85,17 +87,22 @@ class Discretization:
     Attributes:
         spec: the spec (fitted when ``fit`` is not None; ``meta["fit"]`` = :meth:`as_dict`).
         expected_gflops: the expected GFLOPs of the weights (fusion at its probabilities).
-        fit: the fit (None without a budget).
+        fit: the fit (None without a budget; in ns with a latency budget).
         inputs: what it was decided from (``final_selection.json`` of a finished search).
+        decision: the decision (:func:`~archtools.analysis.final.decide`).
     """
 
     spec: ArchSpec
     expected_gflops: float
     fit: BudgetFit | None
     inputs: SelectionInputs | None = None
+    decision: Decision | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """Expected, thresholded and fitted GFLOPs side by side, gaps relative to the budget."""
+        """Expected, thresholded and fitted GFLOPs (ms with a latency budget) side by side,
+        gaps relative to the budget."""
+        if self.decision is not None:
+            return self.decision.summary()
         return fit_summary(self.expected_gflops, self.fit)
 
 
@@ -110,6 +117,7 @@ def supernet_discretization(
     fit: str | None = None,
     budget_gflops: float | None = None,
     convention: str = DEFAULT_CONVENTION,
+    latency: LatencyBudget | None = None,
 ) -> Discretization:
     """The discretisation of a :class:`~archtools.nn.supernet.Supernet`, fitted to the budget.
 
@@ -122,6 +130,7 @@ def supernet_discretization(
         fit: ``budget``, ``fill`` or ``none`` (default: ``budget`` when there is a budget).
         budget_gflops: the budget (default: ``meta["budget_gflops"]``, if any).
         convention: the FLOPs convention of the budget.
+        latency: a latency budget instead (the fit against its table; ``meta["budget_ms"]``).
     """
     import torch
 
@@ -131,6 +140,8 @@ def supernet_discretization(
     gate = supernet.gate
     info = {"gate": gate.name, "selection": gate.selection, "threshold": threshold, **(meta or {})}
     budget = budget_gflops if budget_gflops is not None else info.get("budget_gflops")
+    if latency is not None:
+        budget = None  # the latency budget is the one fitted to
     inputs = SelectionInputs(
         w.astype(np.float64),  # the float32 values, exactly
         p.astype(np.float64),
@@ -142,14 +153,18 @@ def supernet_discretization(
         fit=fit,
         budget_gflops=None if budget is None else float(budget),
         convention=convention,
+        budget_ms=None if latency is None else latency.budget_ms,
+        latency_table=None if latency is None else latency.table.source,
     )
-    made = decide(inputs, height, width, supernet.keypoints)
+    made = decide(inputs, height, width, supernet.keypoints, latency)
     if made.fit is not None:
-        info["fit"] = fit_summary(made.expected_gflops, made.fit)
+        info["fit"] = made.summary()
+    if latency is not None:
+        info["budget_ms"] = latency.budget_ms
     spec = ArchSpec.from_arch(
         made.arch, name=name, height=height, width=width, keypoints=supernet.keypoints, meta=info
     )
-    return Discretization(spec, made.expected_gflops, made.fit, inputs)
+    return Discretization(spec, made.expected_gflops, made.fit, inputs, made)
 
 
 def supernet_spec(

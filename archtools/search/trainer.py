@@ -480,7 +480,7 @@ class Search(RunLoop):
             "seed": cfg.seed,
             "gate_config": cfg.gate,
         }
-        disc = supernet_discretization(
+        return supernet_discretization(
             self.supernet,
             height=cfg.height,
             width=cfg.width,
@@ -489,9 +489,8 @@ class Search(RunLoop):
             meta=meta,
             fit=cfg.fit,
             convention=cfg.convention,
+            latency=self.latency,  # a latency budget: the fit is against the latency table
         )
-        # a latency budget: the thresholded architecture fitted against the latency table
-        return disc if self.latency is None else self.latency.refit(disc, cfg.fit)
 
     def final_flops(self) -> float:
         """Expected GFLOPs of the current alphas (fusion at its probabilities)."""
