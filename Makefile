@@ -22,12 +22,14 @@ demo: $(STAMP)
 # fixture stay on one worker (tests/conftest.py groups them; --dist loadgroup).
 PYTEST_WORKERS ?= 2
 PYTEST_PARALLEL = $(if $(filter 1,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadgroup)
+# More pytest flags, e.g. `make test PYTEST_ARGS=--durations=25` (the slowest tests).
+PYTEST_ARGS ?=
 
 test: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_PARALLEL)
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow"
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check archtools tests
