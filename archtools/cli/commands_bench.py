@@ -64,8 +64,14 @@ def bench_analysis(
     summary = [
         (f"{f} total (s)", f"{res[f'pipeline_{f}']['total_s']:.2f}") for f in ("parquet", "csv")
     ]
-    emit(Output(data=res, tables=[Table(["rows", "CSV read (s)", "Parquet read (s)"], table)],
-                summary=[*summary, ("report", str(out))]), fmt)
+    emit(
+        Output(
+            data=res,
+            tables=[Table(["rows", "CSV read (s)", "Parquet read (s)"], table)],
+            summary=[*summary, ("report", str(out))],
+        ),
+        fmt,
+    )
 
 
 @bench_app.command("budget")
@@ -84,8 +90,10 @@ def bench_budget(
 
     res = run_budget_bench(preset, None, budget_gflops, n_samples=samples, repeats=repeats)
     write_budget_report(res, out)
-    rows = [[c["budget_gflops"], c["count_s"], c["relative_width"], c["speedup_at_equal_width"]]
-            for c in res["counts"]]
+    rows = [
+        [c["budget_gflops"], c["count_s"], c["relative_width"], c["speedup_at_equal_width"]]
+        for c in res["counts"]
+    ]
     summary = [("samples/s", f"{res['samples_per_s']:,.0f}"), ("report", str(out))]
     table = Table(["budget GFLOPs", "count (s)", "relative width", "ratio at equal width"], rows)
     emit(Output(data=res, tables=[table], summary=summary), fmt)
@@ -94,7 +102,10 @@ def bench_budget(
 @bench_app.command("search")
 def bench_search(
     out: Path | None = typer.Option(
-        None, "--out", "-o", help="Markdown report to write (default reports/bench-search.md; "
+        None,
+        "--out",
+        "-o",
+        help="Markdown report to write (default reports/bench-search.md; "
         "reports/bench-allocator.md with --part allocator).",
     ),
     part: str = typer.Option(
@@ -207,9 +218,7 @@ def bench_supernet(
         "--steps",
         help="Timed steps per implementation (median; naive and fast in turn).",
     ),
-    warmup: int = typer.Option(
-        DEFAULT_WARMUP, "--warmup", help="Untimed steps first (per child)."
-    ),
+    warmup: int = typer.Option(DEFAULT_WARMUP, "--warmup", help="Untimed steps first (per child)."),
     threads: int | None = typer.Option(None, "--threads", help="torch threads (default: CPUs)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP on CUDA)."),
     checkpoint: str = typer.Option(
@@ -272,7 +281,8 @@ def bench_train(
         Path("runs") / "bench-train", "--runs", help="Run directories of the sweep."
     ),
     variants: str = typer.Option(
-        "default,mse,sigma2.5,lr1e-3,constant,batch16", "--variants",
+        "default,mse,sigma2.5,lr1e-3,constant,batch16",
+        "--variants",
         help="Comma-separated: default, mse, sigma2.5, lr1e-3, constant, batch16.",
     ),
     steps: int = typer.Option(400, "--steps", help="Steps per variant."),
@@ -340,3 +350,54 @@ app = typer.Typer()
 """The commands of this module (the ``bench`` group), added to the main app by ``cli.main``."""
 bench_app.add_typer(commands_data.bench_commands)
 app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("latency")
+def bench_latency(
+    resolution: str = typer.Option("64x64", "--resolution", "-r", help="Search and timing HxW."),
+    budgets: str = typer.Option(
+        "0.3,0.5",
+        "--budgets",
+        help="Budgets as fractions of the restricted space's dearest "
+        "architecture's table latency (comma-separated).",
+    ),
+    steps: int = typer.Option(80, "--steps", help="Search steps per budget."),
+    threads: int = typer.Option(1, "--threads", help="ONNX Runtime intra-op threads."),
+    n_error: int = typer.Option(20, "--n-error", help="Architectures timed for the table's error."),
+    table: Path | None = typer.Option(
+        None, "--table", help="A latency table at the resolution (default: build one)."
+    ),
+    clock: str = typer.Option("wall", "--clock", help="wall or cpu."),
+    runs: Path = typer.Option(
+        Path("runs") / "bench-latency", "--runs", help="Directory of the table and searches."
+    ),
+    out: Path = typer.Option(
+        REPORTS / "latency-budget.md", "--out", "-o", help="Markdown report (.json beside)."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars."),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Latency-budgeted searches: each fitted architecture measured against its budget plus the
+    table's measured error (ONNX Runtime)."""
+    from archtools.bench.latency import run_latency_budget_bench
+    from archtools.errors import ArchtoolsError
+    from archtools.space.macro import parse_resolution
+
+    h, w = parse_resolution(resolution)
+    try:
+        fracs = tuple(float(b) for b in budgets.split(",") if b.strip())
+    except ValueError:
+        bad = f"--budgets must be comma-separated numbers, got {budgets!r}"
+        raise ArchtoolsError(bad) from None
+    res = run_latency_budget_bench(
+        h, w, fracs, steps=steps, threads=threads, n_error=n_error,
+        table_path=None if table is None else str(table), runs=str(runs), report=str(out),
+        clock=clock, progress=progress,
+    )  # fmt: skip
+    cols = ["budget ms", "fitted ms (table)", "measured ms", "bound ms", "within bound"]
+    rows = [[r["budget_ms"], r["fitted_ms"], r["measured_ms"], r["bound_ms"],
+             r["within_bound"]] for r in res["results"]]  # fmt: skip
+    summary = [("table error 5-95 %", f"{res['error_quantiles'][5]:+.3f} .. "
+                                      f"{res['error_quantiles'][95]:+.3f}"),
+               ("report", str(out))]  # fmt: skip
+    emit(Output(data=res, tables=[Table(cols, rows)], summary=summary), fmt)
