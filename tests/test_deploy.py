@@ -308,3 +308,25 @@ def test_eval_on_onnxruntime_equals_torch(tmp_path: Path) -> None:
     for ra, rb in zip(a, b, strict=True):
         # float32 rounding moves the sub-pixel peak by ~1e-3 px (of ~40)
         assert ra["keypoint_error_px"] == pytest.approx(rb["keypoint_error_px"], rel=1e-4)
+
+
+def test_calibration_fits_a_factor_and_an_affine_map() -> None:
+    from archtools.deploy.correlate import Correlation
+
+    rng = np.random.default_rng(0)
+    table = rng.uniform(1.0, 20.0, 40)
+    res = Correlation(32, 32, 9, machine_info("onnxruntime", 1), Protocol())
+    # measured = 3 ms + 1.5 x table: no one factor maps it within 10 % over 1-20 ms, the
+    # affine fit does exactly
+    res.rows = [{"kind": "uniform", "table_ms": float(t), "measured_ms": 3.0 + 1.5 * float(t)}
+                for t in table]  # fmt: skip
+    cal = res.calibration(n_fit=20)
+    assert cal["held_out"] == 20
+    aff = cal["affine"]
+    assert aff["offset_ms"] == pytest.approx(3.0) and aff["slope"] == pytest.approx(1.5)
+    assert aff["within_10pct"] == 20 and abs(aff["error_quantiles"][50]) < 1e-9
+    ratio = 1.5 + 3.0 / table
+    e = (cal["scale"] * table - (3.0 + 1.5 * table)) / (3.0 + 1.5 * table)
+    assert cal["scale"] == pytest.approx(float(np.median(ratio[np.random.default_rng(0)
+                                                         .permutation(40)[:20]])))  # fmt: skip
+    assert cal["within_10pct"] < 20 and np.abs(e).max() > 0.1
