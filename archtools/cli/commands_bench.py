@@ -401,3 +401,32 @@ def bench_latency(
                                       f"{res['error_quantiles'][95]:+.3f}"),
                ("report", str(out))]  # fmt: skip
     emit(Output(data=res, tables=[Table(cols, rows)], summary=summary), fmt)
+
+
+@bench_app.command("export")
+def bench_export(
+    presets: str = typer.Option(
+        "linemod,speedplus", "--presets", help="Presets whose sizes to check (comma-separated)."
+    ),
+    exporter: str = typer.Option("torchscript", "--exporter", help="torchscript or dynamo."),
+    out: Path = typer.Option(
+        REPORTS / "export-equality.md", "--out", "-o", help="Markdown report (.json beside)."
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars."),
+    fmt: Format = FORMAT_OPTION,
+) -> None:
+    """Every part of the space (stem, candidates, adds, fusions, head) exported to ONNX at the
+    presets' sizes and compared with PyTorch on ONNX Runtime."""
+    from archtools.bench.export import run_export_bench
+    from archtools.space.macro import get_preset
+
+    names = tuple(p.strip() for p in presets.split(",") if p.strip())
+    for n in names:
+        get_preset(n)  # an unknown preset: a clear error before any work
+    res = run_export_bench(names, exporter=exporter, report=str(out), progress=progress)
+    cols = ["preset", "parts", "equal", "worst relative error", "s"]
+    rows = [[n, p["parts"], p["equal"], p["worst"]["rel_err"] if p["worst"] else None,
+             p["seconds"]] for n, p in res["presets"].items()]  # fmt: skip
+    slim = {**res, "presets": {n: {k: v for k, v in p.items() if k != "rows"}
+                               for n, p in res["presets"].items()}}  # fmt: skip
+    emit(Output(data=slim, tables=[Table(cols, rows)], summary=[("report", str(out))]), fmt)
