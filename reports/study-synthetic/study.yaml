@@ -3,9 +3,9 @@
 # synthetic scenes at 64x64, in the demo's restricted space (four candidates of very different
 # cost on every layer, all four fusions) with the demo's architecture learning rate and eps end
 # (archtools/search/demo.py), so that a short search converges. Each fitted architecture is
-# retrained with the training recipe (streamed scenes, one-cycle to 4e-3) for 1500 steps of 8
-# (12,000 scenes), sized so that the 12 runs fit about an hour on this 2-core machine (README),
-# and scored on 200 scenes of the test range.
+# retrained with the default training recipe unchanged (streamed scenes, one-cycle to 4e-3,
+# 2400 steps of 16: 38,400 scenes), about two hours for the 12 runs on this 2-core machine
+# (README), and scored on 200 scenes of the test range.
 name: study-synthetic (64x64, restricted space, 0.03 GFLOPs)
 gates: [polarized, softmax, sigmoid, random]
 budgets_gflops: [0.03]
@@ -24,10 +24,10 @@ search:
   eps_end: 0.01
   checkpoint_every: 20
 train:
-  steps: 1500
-  batch_size: 8
+  steps: 2400
+  batch_size: 16
   val_size: 100
-  checkpoint_every: 250
+  checkpoint_every: 400
 eval:
   n: 200
 jobs: 2
