@@ -34,6 +34,7 @@ from archtools.cli.commands_data import (
 from archtools.cli.common import ARCH_STEP_OPTION, CONVENTION_HELP, FORMAT_OPTION, architecture
 from archtools.cli.output import Format, Output, Table, emit
 from archtools.errors import ArchtoolsError
+from archtools.search.config import DEFAULT_TRAIN_STEPS
 
 OUT_HELP = "Run directory to write (config.yaml, traces, checkpoints, final spec, run.json)."
 CONFIG_HELP = "YAML or JSON config file; the flags override it."
@@ -250,7 +251,9 @@ def train(
     resolution: str | None = typer.Option(
         None, "--resolution", help="Input HxW (default: the spec's)."
     ),
-    steps: int | None = typer.Option(None, "--steps", help="Training steps (default 30)."),
+    steps: int | None = typer.Option(
+        None, "--steps", help=f"Training steps (default {DEFAULT_TRAIN_STEPS}: the recipe)."
+    ),
     epochs: int | None = typer.Option(None, "--epochs", help="Epochs (instead of steps)."),
     batch_size: int | None = typer.Option(None, "--batch-size", help="Batch per process."),
     seed: int | None = typer.Option(None, "--seed", help="Seed."),
