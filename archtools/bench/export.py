@@ -19,12 +19,12 @@ Example:
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 from archtools.errors import ArchtoolsError
+from archtools.flops.machine import load_line
 from archtools.io import atomic_write_text
 
 PRESET_NAMES = ("linemod", "speedplus")
@@ -126,10 +126,7 @@ def run_export_bench(
             "worst": worst, "seconds": round(time.perf_counter() - ts, 1), "rows": rows,
         }  # fmt: skip
     out["seconds"] = round(time.perf_counter() - t0, 1)
-    try:
-        out["load"] = " ".join(f"{v:.1f}" for v in os.getloadavg())
-    except OSError:
-        out["load"] = "unknown"
+    out["load"] = load_line()
     if report is not None:
         atomic_write_text(Path(report), markdown(out))
         atomic_write_text(Path(report).with_suffix(".json"), json.dumps(out, indent=1) + "\n")

@@ -28,7 +28,6 @@ Example:
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -37,6 +36,8 @@ from typing import Any
 import numpy as np
 
 from archtools.errors import ArchtoolsError
+from archtools.flops.machine import load_line
+from archtools.flops.tables import DEFAULT_KEYPOINTS
 from archtools.io import atomic_write_text
 
 FRACTIONS = (0.3, 0.5)
@@ -46,13 +47,6 @@ FRACTIONS = (0.3, 0.5)
 def budget_for(dearest_ms: float, fraction: float) -> float:
     """The budget in ms: ``fraction`` of the dearest architecture's table latency."""
     return round(dearest_ms * fraction, 4)
-
-
-def _load() -> str:
-    try:
-        return " ".join(f"{v:.1f}" for v in os.getloadavg())
-    except OSError:
-        return "unknown"
 
 
 def run_latency_budget_bench(
@@ -109,11 +103,11 @@ def run_latency_budget_bench(
 
     if steps < 1 or n_error < 4 or not fractions or not all(0 < f <= 1 for f in fractions):
         raise ArchtoolsError("need steps >= 1, --n-error >= 4 and fractions in (0, 1]")
-    keypoints = 9
+    keypoints = DEFAULT_KEYPOINTS
     out = Path(runs)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    load_start = _load()
+    load_start = load_line()
     pm = PartModels(height, width, keypoints, seed)
     if table_path is None:
         bar = tqdm(total=0, unit="part", disable=not progress, desc="latency table")
@@ -185,7 +179,7 @@ def run_latency_budget_bench(
         "error_quantiles": {q: round(float(np.quantile(e, q / 100)), 4)
                             for q in (5, 25, 50, 75, 95)},
         "e95": round(e95, 4), "errors": errors, "results": results, "steps": steps,
-        "load": f"{load_start} -> {_load()}", "seconds": round(time.perf_counter() - t0, 1),
+        "load": f"{load_start} -> {load_line()}", "seconds": round(time.perf_counter() - t0, 1),
     }  # fmt: skip
     if report is not None:
         atomic_write_text(Path(report), markdown(data))

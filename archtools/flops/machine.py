@@ -96,3 +96,12 @@ def machine_line(info: dict[str, Any]) -> str:
 def same_machine(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Whether two machine lines agree on everything that moves a latency figure."""
     return all(a.get(k) == b.get(k) for k in _COMPARED)
+
+
+def load_line() -> str:
+    """The 1-, 5- and 15-minute load averages, ``"2.1 2.4 2.7"`` (``"unknown"`` where the OS
+    has none): what the benchmarks write beside a timing."""
+    try:
+        return " ".join(f"{v:.1f}" for v in os.getloadavg())
+    except OSError:
+        return "unknown"
