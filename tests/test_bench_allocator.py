@@ -9,6 +9,7 @@ import pytest
 
 from archtools.bench import search as bs
 from archtools.bench.supernet import RETAIN_FREED_MEMORY
+from archtools.search.config import SearchConfig
 
 
 @pytest.mark.slow
@@ -23,7 +24,7 @@ def test_allocator_bench_pairs_each_implementation_with_and_without(tmp_path: Pa
         # the child did set it where asked (glibc here), and left it alone otherwise
         assert r["process_settings"]["retain_freed_memory"] == r["retain_memory"]
         assert r["choice"]["impl"] == r["impl"]
-    assert not RETAIN_FREED_MEMORY  # what archtools search does (the report says why)
+    assert RETAIN_FREED_MEMORY is SearchConfig.model_fields["keep_freed_memory"].default
     for v in res["verdicts"]:
         off, on = (next(r for r in rows if (r["impl"], r["retain_memory"]) == (v["impl"], k))
                    for k in (False, True))  # fmt: skip
@@ -36,3 +37,4 @@ def test_allocator_bench_pairs_each_implementation_with_and_without(tmp_path: Pa
     text = out.read_text()
     assert "AVX2" in text and "load average" in text and "| 32x32 | fused | True |" in text
     assert json.loads(out.with_suffix(".json").read_text())["verdicts"] == res["verdicts"]
+    assert f"`archtools search` sets it: {RETAIN_FREED_MEMORY}" in text

@@ -137,6 +137,8 @@ def test_run_json_records_recipe_and_model_is_the_best_checkpoint(trained: Path)
     recipe = summary["recipe"]
     assert recipe["lr_schedule"] == "onecycle" and recipe["lr_peak"] == 4e-3
     assert recipe["train_scenes"] == "streamed" and recipe["scenes_seen"] == STEPS * 8
+    assert recipe["fusion_init"] == "balanced"  # the default: balance_fusion_inputs
+    assert len(recipe["fusion_scales"]) == 4 and all(k > 0 for k in recipe["fusion_scales"])
     lrs = [float(r["lr"]) for r in csv.DictReader((trained / "scalars.csv").open())]
     assert lrs == pytest.approx([lr_at("onecycle", 4e-3, s, STEPS) for s in range(1, STEPS + 1)])
     rows = _scored_rows(trained)
@@ -152,6 +154,51 @@ def test_run_json_records_recipe_and_model_is_the_best_checkpoint(trained: Path)
     net, _ = load_network(_tiny_spec(), trained / "model.pt")
     again = evaluate(heatmap_fn(net), list(val.items.samples), kind="logits", decode="argmax")
     assert again.summary()["keypoint_error_px"] == pytest.approx(errs[best], rel=1e-4)
+
+
+def test_balanced_fusion_init_gives_each_tap_unit_std_and_leaves_bn_stats() -> None:
+    from archtools.errors import ArchtoolsError
+    from archtools.nn.network import Network, balance_fusion_inputs, build_network
+
+    # three residual candidates on every layer: the identity path grows layer by layer
+    names = ["k3_e1_g3", "k3_e3_g5", "k5_e3_g3"]
+    arch = Arch(masks=(mask_from_names(names),) * 16, fusion=2)
+    torch.manual_seed(0)
+    net = build_network(arch, keypoints=9).train()
+    x = torch.randn(4, 3, SIZE, SIZE)
+
+    def tap_stds() -> list[float]:
+        got: list[float] = []
+        hooks = [p.register_forward_hook(lambda m, i, o: got.append(float(o.std())))
+                 for p in net.fusion.proj]  # fmt: skip
+        with torch.no_grad():
+            net(x)
+        for h in hooks:
+            h.remove()
+        return got
+
+    before = tap_stds()
+    assert max(before) / min(before) > 3  # what the balancing is for
+    weights = [p.weight.clone() for p in net.fusion.proj]
+    buffers = {k: v.clone() for k, v in net.state_dict().items() if "running" in k}
+    scales = balance_fusion_inputs(net, x)
+    now = net.state_dict()
+    assert all(torch.equal(now[k], v) for k, v in buffers.items())  # running stats untouched
+    assert scales == pytest.approx([1 / s for s in before], rel=1e-5)
+    assert tap_stds() == pytest.approx([1.0] * 4, rel=1e-4)
+    for p, w, k in zip(net.fusion.proj, weights, scales, strict=True):
+        assert torch.allclose(p.weight, w * k)
+    with pytest.raises(ArchtoolsError, match="one fusion"):
+        balance_fusion_inputs(Network(None, 9, [["skip"]] * 16), x)
+
+
+def test_fusion_init_default_leaves_the_initialisation(tmp_path: Path) -> None:
+    over = {"steps": 1, "batch_size": 2, "val_size": 2, "checkpoint_every": 1,
+            "num_threads": 1, "progress": False, "fusion_init": "default"}  # fmt: skip
+    cfg = build_train_config({"resolution": [SIZE, SIZE]}, over)
+    train_network(_tiny_spec(), cfg, tmp_path / "run")
+    recipe = json.loads((tmp_path / "run" / "run.json").read_text())["recipe"]
+    assert recipe["fusion_init"] == "default" and recipe["fusion_scales"] is None
 
 
 def test_resume_keeps_the_best_weights(tmp_path: Path, trained: Path) -> None:

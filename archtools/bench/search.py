@@ -219,7 +219,8 @@ def _step_child(args: dict[str, Any]) -> dict[str, Any]:
     from archtools.bench.supernet import RETAIN_FREED_MEMORY, apply_process_settings
     from archtools.search.trainer import Search
 
-    settings = apply_process_settings(bool(args.get("retain_memory", RETAIN_FREED_MEMORY)))
+    keep = bool(args.get("retain_memory", RETAIN_FREED_MEMORY))
+    settings = apply_process_settings(keep)
     torch.set_num_threads(args["threads"])
     device, batch = args.get("device", "cpu"), args.get("batch", BATCH)
     cuda = device.startswith("cuda")
@@ -230,7 +231,8 @@ def _step_child(args: dict[str, Any]) -> dict[str, Any]:
     base = _rss_mib()
     with tempfile.TemporaryDirectory() as tmp:
         cfg = _search_config(args["size"], total, args["impl"], args["amp"], args["threads"],
-                             device, batch, args.get("extra"))  # fmt: skip
+                             device, batch,
+                             {"keep_freed_memory": keep, **(args.get("extra") or {})})  # fmt: skip
         search: Any = None
         try:
             search = Search(cfg, Path(tmp) / "run")
@@ -477,7 +479,11 @@ def write_allocator_report(res: dict[str, Any], path: str | Path) -> None:
         lines.append(f"| {v['size']}x{v['size']} | {v['impl']} | {v['ratio']:.3f} "
                      f"| {v['peak_off_mib']:.0f} | {v['peak_on_mib']:.0f} "
                      f"| {'yes' if v['adopt'] else 'no'} |")  # fmt: skip
-    lines.append("")
+    from archtools.bench.supernet import RETAIN_FREED_MEMORY
+
+    lines += ["", f"`archtools search` sets it: {RETAIN_FREED_MEMORY} (its config key "
+              "`keep_freed_memory`, default true; `run.json` records it under `allocator`).",
+              ""]  # fmt: skip
     atomic_write_text(Path(path).with_suffix(".json"), json.dumps(res, indent=1) + "\n")
     atomic_write_text(path, "\n".join(lines))
 

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from archtools.io import atomic_write_text
+from archtools.search.config import SearchConfig
 from archtools.space.candidates import CANDIDATE_NAMES, get_candidate
 from archtools.space.macro import NUM_LAYERS
 
@@ -50,11 +51,11 @@ DEFAULT_STEPS = 4
 DEFAULT_WARMUP = 2
 """Untimed steps per child first: the second step of a fresh process still runs up to 1.5x
 slower than later ones."""
-RETAIN_FREED_MEMORY = False
+RETAIN_FREED_MEMORY: bool = SearchConfig.model_fields["keep_freed_memory"].default
 """Whether the bench children set glibc's allocator to keep freed memory
-(:func:`archtools.nn.fused.ops.retain_freed_memory`). ``archtools search`` does not, so neither
-do the children: the figures are what a search gets (``reports/bench-supernet.md`` measures
-the setting on its own)."""
+(:func:`archtools.nn.fused.ops.retain_freed_memory`): what ``archtools search`` does by default
+(its config key ``keep_freed_memory``), so the figures are what a search gets
+(``reports/bench-allocator.md`` measures the setting on its own)."""
 
 
 def apply_process_settings(retain_memory: bool = RETAIN_FREED_MEMORY) -> dict[str, Any]:

@@ -210,6 +210,66 @@ def _frozen_batch_norms(module: nn.Module) -> Iterator[None]:
                 m.num_batches_tracked.copy_(tracked)
 
 
+@torch.no_grad()
+def balance_fusion_inputs(net: Network, x: Tensor) -> list[float]:
+    """Rescale the fusion's four 1x1 projections so that each output has unit std on ``x``.
+
+    A data-dependent initialisation (in the manner of LSUV, Mishkin & Matas 2016), part of the
+    training recipe, not of the architecture: it changes no shape, FLOPs or parameter count.
+    Why: a layer's output is the sum of its candidates (SPEC section 2), and every
+    stride-1 candidate adds its input back, so a layer keeping three such candidates triples
+    the identity path; at initialisation the deepest tap (S6, 2x2 at a 64x64 input) can then
+    reach the fusion's sum at 30-50x the scale of the finest (S1), and the heatmap starts as an
+    upsampled 2x2 map that the network must first learn to turn down (the committed study's
+    slowest run). Balanced, the four taps start alike. Batch-norm statistics are left as they
+    were (the forward pass runs in training mode with frozen running statistics).
+
+    Args:
+        net: a discrete network (a single fusion).
+        x: (N, 3, H, W) images, e.g. the first training batch.
+
+    Returns:
+        The factor each projection was scaled by, finest first (1 / its output's std).
+
+    Raises:
+        ArchtoolsError: for a network holding several fusions (a supernet).
+
+    Example:
+        >>> import torch
+        >>> from archtools.space import Arch
+        >>> _ = torch.manual_seed(0)
+        >>> net = build_network(Arch(masks=(1 | 1 << 18,) * 16, fusion=0), keypoints=9).train()
+        >>> x = torch.randn(2, 3, 32, 32)
+        >>> scales = balance_fusion_inputs(net, x)
+        >>> stds = []
+        >>> hooks = [p.register_forward_hook(lambda m, i, o: stds.append(round(float(o.std()), 3)))
+        ...          for p in net.fusion.proj]
+        >>> with torch.no_grad():
+        ...     _ = net(x)
+        >>> len(scales), stds
+        (4, [1.0, 1.0, 1.0, 1.0])
+    """
+    fusion = net.fusion
+    if not isinstance(fusion, FusionBase):
+        raise ArchtoolsError("balancing the fusion's inputs needs a network with one fusion")
+    stds: list[float] = []
+    hooks = [p.register_forward_hook(lambda _m, _i, out: stds.append(float(out.float().std())))
+             for p in fusion.proj]  # fmt: skip
+    try:
+        with _frozen_batch_norms(net):
+            net(x)
+    finally:
+        for h in hooks:
+            h.remove()
+    scales = [1.0 / s if s > 0 else 1.0 for s in stds]
+    for proj, k in zip(fusion.proj, scales, strict=True):
+        assert isinstance(proj, nn.Conv2d)
+        proj.weight.mul_(k)
+        if proj.bias is not None:
+            proj.bias.mul_(k)
+    return scales
+
+
 def _recompute_contexts(
     layer: nn.Module,
 ) -> tuple[contextlib.AbstractContextManager[None], contextlib.AbstractContextManager[None]]:

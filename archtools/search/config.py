@@ -261,6 +261,12 @@ class SearchConfig(RunConfig):
         "start at its shape, or cached: archtools.search.implprobe), naive, or fused "
         "(alias fast)",
     )
+    keep_freed_memory: bool = Field(
+        True,
+        description="set glibc's malloc to keep freed memory for reuse (M_MMAP_MAX 0, a 1 GiB "
+        "M_TRIM_THRESHOLD; process-wide, from the search's start): measured 1.05-1.13x faster "
+        "fused steps at no higher peak (reports/bench-allocator.md); false leaves it as it is",
+    )
     memory_limit_gb: float | None = Field(
         None,
         gt=0,
@@ -362,6 +368,12 @@ class TrainConfig(RunConfig):
         False,
         description="train through torch.compile (inductor); not the default: see "
         "reports/train-synthetic.md for what it measured on a CPU",
+    )
+    fusion_init: Literal["balanced", "default"] = Field(
+        "balanced",
+        description="balanced: before the first step, scale the fusion's four projections to "
+        "unit output std on the first batch (archtools.nn.network.balance_fusion_inputs); "
+        "default: PyTorch's initialisation as it is",
     )
     select: Literal["best", "last"] = Field(
         "best",

@@ -44,7 +44,7 @@ from torch import Tensor, nn
 from archtools.data.sample import Sample
 from archtools.errors import ArchtoolsError
 from archtools.flops import GFLOP, arch_cost
-from archtools.nn.network import build_network
+from archtools.nn.network import Network, balance_fusion_inputs, build_network
 from archtools.pose.decode import Kind, heatmaps_to_keypoints
 from archtools.pose.evaluate import evaluate_sample
 from archtools.search.checkpoint import MODEL_FORMAT, save_checkpoint
@@ -200,6 +200,10 @@ class Training(RunLoop):
             self.order = batch_order(self.train, cfg.batch_size, cfg.seed, rt.rank, rt.world)
             self.total = cfg.resolved_steps(self.order.steps_per_epoch)
             self.net = self.to_device(build_network(spec))
+            self.fusion_scales: list[float] | None = None
+            if cfg.fusion_init == "balanced":  # a resumed run's checkpoint overwrites it
+                x0, _, _ = self.train.batch(self.order.indices(1), rt.device)
+                self.fusion_scales = balance_fusion_inputs(cast(Network, self.net.train()), x0)
             if cfg.channels_last and rt.device.type == "cpu":  # CUDA: to_device did it
                 self.net = self.net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
             self.model: nn.Module = self.wrap_ddp(self.net)
@@ -304,6 +308,9 @@ class Training(RunLoop):
                 "scenes_seen": self.step * cfg.batch_size * self.rt.world,
                 "val_scenes": len(self.val),
                 "select": cfg.select,
+                "fusion_init": cfg.fusion_init,
+                "fusion_scales": None if self.fusion_scales is None
+                else [round(k, 6) for k in self.fusion_scales],
             },
             "failure": failure,
         }

@@ -60,6 +60,7 @@ from torch import Tensor, nn
 
 from archtools.flops import GFLOP, arch_cost, space_costs
 from archtools.nn.fused.layer import FastMixedLayer
+from archtools.nn.fused.ops import allocator_settings
 from archtools.nn.supernet import Supernet
 from archtools.search.checkpoint import SEARCH_FORMAT
 from archtools.search.config import CONFIG_NAME, SearchConfig, save_config
@@ -170,6 +171,8 @@ class Search(RunLoop):
         self.val_order = BatchOrder(len(self.val), cfg.batch_size, cfg.seed + 1, rt.rank, rt.world)
         self.total = cfg.resolved_steps(self.train_order.steps_per_epoch)
         self.schedules = schedules_of(cfg)
+        # before the probe, so that the implementations are timed as the run will take them
+        self.allocator = allocator_settings(cfg.keep_freed_memory)
         # auto: both implementations timed at this run's shape (or the cached verdict)
         first = lambda: (self.train.batch(self.train_order.indices(1), rt.device),  # noqa: E731
                          self.val.batch(self.val_order.indices(1), rt.device))  # fmt: skip
@@ -537,6 +540,7 @@ class Search(RunLoop):
             "resumed_from": self.resumed_from,
             "failure": failure,
             "impl": self.impl.as_dict(),
+            "allocator": self.allocator,
             "memory_plan": self.memory_plan,
             **fields,
             **({} if self.latency is None or final is None else {"latency": final_spec_fit}),

@@ -67,7 +67,30 @@ def retain_freed_memory() -> bool:
     except (OSError, AttributeError):
         return False
     m_trim_threshold, m_mmap_max = -1, -4
-    return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2**30))
+    done = bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2**30))
+    _ALLOCATOR["kept"] = _ALLOCATOR["kept"] or done
+    return done
+
+
+_ALLOCATOR = {"kept": False}
+"""Whether this process has set the allocator (a ``mallopt`` is not taken back)."""
+
+
+def allocator_settings(keep_freed_memory: bool) -> dict[str, bool]:
+    """Apply a run's allocator setting; return what ``run.json`` records of it.
+
+    ``keep_freed_memory`` True calls :func:`retain_freed_memory` (once is enough: later calls
+    repeat the same ``mallopt``); False leaves the allocator alone. The setting is
+    process-wide and cannot be taken back, so ``in_effect`` says whether this process has it,
+    set by this run or an earlier one in the same process.
+
+    Example:
+        >>> allocator_settings(False)["keep_freed_memory"]
+        False
+    """
+    if keep_freed_memory:
+        retain_freed_memory()
+    return {"keep_freed_memory": keep_freed_memory, "in_effect": _ALLOCATOR["kept"]}
 
 
 def to_rows(x: Tensor) -> Tensor:
