@@ -203,13 +203,20 @@ def table(
     additivity: int = typer.Option(
         4, "--additivity", help="Layers on which combining candidates is checked (0: none)."
     ),
+    in_context: int = typer.Option(
+        0, "--in-context", help="Then time the parts inside N whole networks drawn from the "
+        "space (ONNX Runtime's profiler) and keep those entries (archtools.deploy.incontext; "
+        "0: the parts alone).",
+    ),
     progress: bool | None = typer.Option(None, "--progress/--no-progress", help="Progress bar."),
     clock: str = CLOCK_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
     """Measure every (layer, candidate), the adds, stem, fusions and head into a latency table."""
     from archtools.cli.common import resolve_resolution
+    from archtools.deploy.compose import PartModels
     from archtools.deploy.latency import Protocol
+    from archtools.deploy.runtime import TIMING_EXPORTER
     from archtools.deploy.table import build_table
     from archtools.flops.machine import machine_line
 
@@ -217,19 +224,40 @@ def table(
     k = k if keypoints is None else keypoints
     if k < 1:
         raise ArchtoolsError(f"must be >= 1, got {k}", where="--keypoints")
+    if in_context < 0:
+        raise ArchtoolsError(f"must be >= 0, got {in_context}", where="--in-context")
     proto = Protocol(warmup, min_runs, runs, max_seconds, clock)
-    bar, step = _progress(sys.stderr.isatty() if progress is None else progress)
+    name = _backend(backend)
+    if in_context and name != "onnxruntime":
+        raise ArchtoolsError(f"needs the onnxruntime backend, not {name}", where="--in-context")
+    models = PartModels(h, w, k, 0, TIMING_EXPORTER) if name == "onnxruntime" else None
+    show = sys.stderr.isatty() if progress is None else progress
+    bar, step = _progress(show)
     try:
-        t = build_table(h, w, k, _backend(backend), threads, proto, additivity,
+        t = build_table(h, w, k, name, threads, proto, additivity, models=models,
                         progress=step)  # type: ignore[arg-type]  # fmt: skip
     finally:
         bar.close()  # type: ignore[attr-defined]
+    if in_context:
+        from archtools.deploy.incontext import refine_in_context
+
+        bar, step = _progress(show)
+        try:
+            assert models is not None
+            t = refine_in_context(t, models, in_context, progress=step)  # type: ignore[arg-type]
+        finally:
+            bar.close()  # type: ignore[attr-defined]
     t.save(str(out))
     summary = [
         ("wrote", f"{out} ({len(t.entries)} entries, {h}x{w}, K = {k}, "
                   f"{t.extra['seconds']:.0f} s)"),
         ("machine", machine_line(t.machine)),
     ]  # fmt: skip
+    ctx = t.extra.get("in_context")
+    if ctx is not None:
+        summary.append(("in context", f"{ctx['networks']} networks, {ctx['keys_seen']} of "
+                        f"{ctx['keys']} keys seen, kernel-to-latency scale {ctx['scale']}, "
+                        f"others x {ctx['unseen_factor']}"))  # fmt: skip
     rows = [
         [a["layer"], "+".join(a["candidates"]), a["measured_ms"], a["predicted_ms"],
          a["error"]] for a in t.extra.get("additivity", [])
@@ -237,7 +265,8 @@ def table(
     cols = ["layer", "candidates together", "measured ms", "table sum ms", "error"]
     tables = [Table(cols, rows, title="additivity")] if rows else []
     data = {"written": str(out), "entries": len(t.entries), "seconds": t.extra["seconds"],
-            "machine": t.machine, "additivity": t.extra.get("additivity", [])}  # fmt: skip
+            "machine": t.machine, "additivity": t.extra.get("additivity", []),
+            "in_context": ctx}  # fmt: skip
     emit(Output(data=data, tables=tables, summary=summary), fmt)
     say(f"wrote {out}")
 

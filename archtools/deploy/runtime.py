@@ -144,8 +144,12 @@ def first_line(exc: BaseException) -> str:
     return line if len(line) <= 300 else line[:297] + "..."
 
 
-def ort_session(model: bytes, threads: int = 1) -> Any:
-    """An ONNX Runtime CPU session with ``threads`` intra-op threads, sequential, optimised."""
+def ort_session(model: bytes, threads: int = 1, profile_prefix: str | None = None) -> Any:
+    """An ONNX Runtime CPU session with ``threads`` intra-op threads, sequential, optimised.
+
+    ``profile_prefix``: with it, ONNX Runtime's profiler is on and writes its JSON there
+    (``session.end_profiling()`` returns the file).
+    """
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -154,6 +158,9 @@ def ort_session(model: bytes, threads: int = 1) -> Any:
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
+    if profile_prefix is not None:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
     return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
 
 

@@ -4,8 +4,9 @@
 # cost on every layer, all four fusions) with the demo's architecture learning rate and eps end
 # (archtools/search/demo.py), so that a short search converges. Each fitted architecture is
 # retrained with the default training recipe unchanged (streamed scenes, one-cycle to 4e-3,
-# 2400 steps of 16: 38,400 scenes), about two hours for the 12 runs on this 2-core machine
-# (README), and scored on 200 scenes of the test range.
+# 2400 steps of 16: 38,400 scenes, the fusion's projections balanced on the first batch),
+# under two hours for the 12 runs on this 2-core machine (README), and scored on 200 scenes
+# of the test range.
 name: study-synthetic (64x64, restricted space, 0.03 GFLOPs)
 gates: [polarized, softmax, sigmoid, random]
 budgets_gflops: [0.03]

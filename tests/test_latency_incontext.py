@@ -1,0 +1,117 @@
+"""In-context latency-table entries: parts timed inside whole networks (ONNX Runtime profiler)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("onnxruntime")
+
+from archtools.deploy.compose import PartModels
+from archtools.deploy.incontext import (
+    _profiled_runs,
+    node_part,
+    parse_profile,
+    refine_in_context,
+)
+from archtools.deploy.latency import Protocol
+from archtools.flops.latency_table import OVERHEAD_KEY, LatencyTable, candidate_key
+from archtools.space import SearchSpace
+
+SIZE = 32
+FEW = ["k3_e1_g3", "k3_e3_g5", "skip"]  # a few parts to export, so the tests take seconds
+TINY = Protocol(warmup=1, min_runs=2, max_runs=3, max_seconds=0.05)
+
+
+def test_parse_profile_splits_runs_and_gives_inserted_nodes_to_the_part_before() -> None:
+    def node(name: str, ts: int, dur: int) -> dict[str, object]:
+        return {"cat": "Node", "name": f"{name}_kernel_time", "ts": ts, "dur": dur}
+
+    ev = [
+        {"cat": "Session", "name": "model_run", "ts": 100, "dur": 50},
+        {"cat": "Session", "name": "model_run", "ts": 200, "dur": 50},
+        node("stem//Conv", 90, 7),  # before any run: not counted
+        node("stem//Conv", 101, 10), node("ReorderOutput_token_3", 112, 2),
+        node("l2/k3_e1_g3//Conv", 115, 20), node("l2/sum0", 136, 1), node("head//Conv", 140, 5),
+        {"cat": "Node", "name": "head//Conv_fence_before", "ts": 139, "dur": 1},  # not a kernel
+        node("l2/skip//Conv", 201, 30), node("Reorder_token_9", 232, 4),
+    ]  # fmt: skip
+    got = parse_profile(ev)
+    ms = [{p: round(v * 1000) for p, v in run.items()} for run in got]  # back to microseconds
+    assert ms == [
+        {("stem", None, None): 12, ("candidate", 2, "k3_e1_g3"): 20, ("add", 2, None): 1,
+         ("head", None, None): 5},
+        {("candidate", 2, "skip"): 34},
+    ]  # fmt: skip
+    assert node_part("l2/not_a_candidate/Conv") is None
+    assert node_part("l12/sum3") == ("add", 12, None)
+
+
+@pytest.fixture(scope="module")
+def models() -> PartModels:
+    return PartModels(SIZE, SIZE, 9)
+
+
+def test_a_real_profile_names_every_part_of_the_network(models: PartModels) -> None:
+    import numpy as np
+
+    arch = SearchSpace.restricted(FEW).sample(1, rng=3)[0]
+    model = models.network(arch).SerializeToString()
+    feed = {"image": np.zeros((1, 3, SIZE, SIZE), dtype=np.float32)}
+    runs = _profiled_runs(model, feed, threads=1, runs=2, warmup=1)
+    assert len(runs) == 2
+    want = {("stem", None, None), ("fusion", None, None), ("head", None, None)}
+    for i in range(16):
+        names = arch.layer_names(i)
+        want |= {("candidate", i, n) for n in names if n != "skip" or i in (0, 1, 2, 4, 6, 9, 12)}
+    for run in runs:
+        # every part of the network shows (an identity skip runs no kernel) and nothing else
+        assert want <= set(run) and all(p[0] != "candidate" or p[2] in arch.layer_names(p[1])
+                                         for p in run)  # fmt: skip
+        assert all(v > 0 for v in run.values())
+
+
+def test_refine_in_context_replaces_seen_entries_and_scales_the_rest(models: PartModels) -> None:
+    base = replace(LatencyTable.synthetic(SIZE, SIZE, 9), backend="onnxruntime")
+    space = SearchSpace.restricted(FEW)
+    t = refine_in_context(base, models, n=2, runs=2, protocol=TINY, space=space)
+    info = t.extra["in_context"]
+    assert info["networks"] == 2 and len(info["per_network"]) == 2 and info["scale"] > 0
+    for net in info["per_network"]:
+        assert net["measured_ms"] > 0 and net["kernel_ms"] > 0
+    s = t.shapes
+    seen = {candidate_key(ls, n) for a in space.sample(2, rng=1) for ls in s.layers
+            for n in a.layer_names(ls.layer.index)}  # fmt: skip
+    seen.discard(candidate_key(s.layers[3], "skip"))  # identity skips run no kernel
+    assert 0 < info["keys_seen"] < info["keys"]
+    unseen = candidate_key(s.layers[5], "k7_e6_g5")  # never drawn from FEW
+    f = info["unseen_factor"] * info["scale"]
+    assert t.entries[unseen].median_ms == pytest.approx(base.entries[unseen].median_ms * f,
+                                                        rel=1e-3)  # fmt: skip
+    assert t.entries[OVERHEAD_KEY] == base.entries[OVERHEAD_KEY]
+    changed = [k for k in seen if k in t.entries and t.entries[k].count > 1]
+    assert changed  # keys of layers of equal shapes, or both networks, pool their samples
+    with pytest.raises(Exception, match="onnxruntime"):
+        refine_in_context(LatencyTable.synthetic(SIZE, SIZE, 9), models, n=1)
+
+
+def test_cli_table_in_context_and_its_errors(tmp_path: Path) -> None:
+    env = {**os.environ, "ARCHTOOLS_DEBUG": ""}
+    bad = subprocess.run(
+        [sys.executable, "-m", "archtools", "latency", "table", "-r", "32x32", "--backend",
+         "torch", "--in-context", "1", "-o", str(tmp_path / "t.json")],
+        capture_output=True, text=True, timeout=300, env=env, check=False,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "--in-context" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "t.json").exists()
+    neg = subprocess.run(
+        [sys.executable, "-m", "archtools", "latency", "table", "-r", "32x32", "--in-context",
+         "-1", "-o", str(tmp_path / "t.json")],
+        capture_output=True, text=True, timeout=300, env=env, check=False,
+    )  # fmt: skip
+    assert neg.returncode == 2 and "--in-context" in neg.stderr
