@@ -347,8 +347,9 @@ class TrainConfig(RunConfig):
 
     The defaults are the measured recipe (``reports/train-synthetic.md``): synthetic scenes
     streamed (never repeated), batch 16, AdamW with the one-cycle schedule to 4e-3, the KL
-    heatmap loss, 2400 steps; 200 validation scenes scored (keypoint error in pixels, ADD(-S))
-    at every checkpoint, the best kept.
+    heatmap loss, 2400 steps, the fusion's projections balanced on the first batch (README:
+    the recipe); 200 validation scenes scored (keypoint error in pixels, ADD(-S)) at every
+    checkpoint, the best kept.
     """
 
     train_size: int | None = Field(

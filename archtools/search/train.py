@@ -6,8 +6,10 @@ directory and lock, checkpoints, resume, the non-finite stop, SIGTERM), for one 
 TrainConfig` (measured in ``reports/train-synthetic.md``): synthetic scenes streamed from
 ``(data_seed, index)`` so that no scene is seen twice (``train_size: null``), batch 16, AdamW
 with clipping at 1.0 and the one-cycle learning rate to 4e-3 (:func:`archtools.search.
-schedules.lr_at`, a pure function of the step), the KL heatmap loss. It trains at the spec's
-input size unless the config says otherwise.
+schedules.lr_at`, a pure function of the step), the KL heatmap loss, and the fusion's four
+projections balanced to unit std on the first batch before the first step (``fusion_init:
+balanced``, :func:`archtools.nn.network.balance_fusion_inputs`). It trains at the spec's input
+size unless the config says otherwise.
 
 At every checkpoint the network is scored on the validation split (synthetic: scenes of the
 validation range, which training never draws, :data:`archtools.data.synthetic.SCENE_RANGES`):
