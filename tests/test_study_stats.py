@@ -23,8 +23,8 @@ from archtools.study.stats import (
     paired_differences,
 )
 
-# measured: the committed study's nine runs (reports/study-synthetic/study.csv, 64x64,
-# 120 steps), keypoint error px per gate and seed 0, 1, 2
+# measured: the nine runs of an early version of the committed study (64x64, 120 steps),
+# keypoint error px per gate and seed 0, 1, 2
 MEASURED = {
     "polarized": [13.791582, 14.108352, 14.947122],
     "softmax": [13.928290, 14.440052, 13.699412],
