@@ -40,6 +40,7 @@ from __future__ import annotations
 import json
 import random
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -150,9 +151,25 @@ class _Termination:
     requested = False
 
 
+_PENDING_STOP = threading.Event()
+
+
+def request_stop() -> None:
+    """Ask the next loop to stop after its first step, as SIGTERM inside it would.
+
+    For a stop asked for where no loop listens (e.g. between a study run's search and its
+    training, :func:`archtools.study.slurm._stop_the_loop`): it is kept until a loop starts,
+    instead of being lost.
+    """
+    _PENDING_STOP.set()
+
+
 @contextmanager
 def _on_sigterm() -> Iterator[_Termination]:
     flag = _Termination()
+    if _PENDING_STOP.is_set():  # asked for before this loop listened
+        _PENDING_STOP.clear()
+        flag.requested = True
 
     def handler(signum: int, frame: FrameType | None) -> None:
         flag.requested = True

@@ -198,13 +198,18 @@ def _stop_the_loop(signum: int, frame: FrameType | None) -> None:
     """USR2 (time limit near) or SIGTERM outside a loop: stop as SIGTERM stops a loop.
 
     In a loop (its own SIGTERM handler installed) that handler is called: the loop stops
-    after the step it is in. The request is also repeated (SIGTERM to this process every
-    :data:`RESEND_S`) so that a signal arriving where no loop listens (between the search
-    and the training) stops the next loop after its first step instead of being lost.
+    after the step it is in. Where no loop listens (between the search and the training) the
+    request is kept (:func:`archtools.search.loop.request_stop`): the next loop stops after its
+    first step instead of it being lost. It is also repeated (SIGTERM to this process every
+    :data:`RESEND_S`), for a loop that started before the request was kept.
     """
     handler = signal.getsignal(signal.SIGTERM)
     if callable(handler) and handler is not _stop_the_loop:
         handler(signal.SIGTERM, frame)
+    else:  # no loop listens: the next one stops after its first step
+        from archtools.search.loop import request_stop
+
+        request_stop()
     if not _RESENDING.is_set():
         _RESENDING.set()
         pid = os.getpid()
