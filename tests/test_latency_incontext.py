@@ -94,6 +94,9 @@ def test_refine_in_context_replaces_seen_entries_and_scales_the_rest(models: Par
     assert t.entries[unseen].median_ms == pytest.approx(base.entries[unseen].median_ms * f,
                                                         rel=1e-3)  # fmt: skip
     assert t.entries[OVERHEAD_KEY] == base.entries[OVERHEAD_KEY]
+    from archtools.deploy.correlate import _context_line  # what the correlate report says
+
+    assert "`--in-context 2`" in _context_line(t) and "timed alone" in _context_line(base)
     changed = [k for k in seen if k in t.entries and t.entries[k].count > 1]
     assert changed  # keys of layers of equal shapes, or both networks, pool their samples
     with pytest.raises(Exception, match="onnxruntime"):

@@ -250,6 +250,17 @@ def scatter_png(res: Correlation) -> bytes:
     return buf.getvalue()
 
 
+def _context_line(table: Any) -> str:
+    """How the table's entries were measured: alone, or in context (``--in-context``)."""
+    ctx = table.extra.get("in_context")
+    if not isinstance(ctx, dict):
+        return "; each part timed alone"
+    return (f"; entries measured in context (`--in-context {ctx['networks']}`: {ctx['keys_seen']}"
+            f" of {ctx['keys']} keys inside {ctx['networks']} networks drawn with seed "
+            f"{ctx['seed']}, kernel-to-latency scale {ctx['scale']}, the other keys x "
+            f"{ctx['unseen_factor']}; {ctx['seconds']} s more)")  # fmt: skip
+
+
 def _calibration_lines(cal: dict[str, Any] | None) -> list[str]:
     if cal is None:
         return []
@@ -293,7 +304,7 @@ def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str
         f"over the space, the rest uniform under the paper's 5 and 10 GFLOPs budgets scaled by "
         "pixel count)",
         f"- latency table: {len(table.entries)} entries, built in "
-        f"{table.extra.get('seconds', '?')} s on the same machine",
+        f"{table.extra.get('seconds', '?')} s on the same machine{_context_line(table)}",
         "",
         "## Rank correlation with measured latency",
         "",
