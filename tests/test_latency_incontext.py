@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("onnxruntime")
 
-from archtools.deploy.compose import PartModels
+from archtools.deploy.compose import PartModels, add_name, candidate_prefix
 from archtools.deploy.incontext import (
     _profiled_runs,
     node_part,
@@ -49,7 +49,10 @@ def test_parse_profile_splits_runs_and_gives_inserted_nodes_to_the_part_before()
         {("candidate", 2, "skip"): 34},
     ]  # fmt: skip
     assert node_part("l2/not_a_candidate/Conv") is None
-    assert node_part("l12/sum3") == ("add", 12, None)
+    # the names the wiring gives (compose) are the names parsed here
+    assert node_part(add_name(12, 3)) == ("add", 12, None)
+    got = node_part(candidate_prefix(3, "k5_e3_g3") + "ghost1/Conv")
+    assert got == ("candidate", 3, "k5_e3_g3")
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +72,8 @@ def test_a_real_profile_names_every_part_of_the_network(models: PartModels) -> N
     for i in range(16):
         names = arch.layer_names(i)
         want |= {("candidate", i, n) for n in names if n != "skip" or i in (0, 1, 2, 4, 6, 9, 12)}
+        if len(names) > 1:  # its Add nodes, named by the wiring
+            want.add(("add", i, None))
     for run in runs:
         # every part of the network shows (an identity skip runs no kernel) and nothing else
         assert want <= set(run) and all(p[0] != "candidate" or p[2] in arch.layer_names(p[1])

@@ -36,6 +36,19 @@ from archtools.space.arch import Arch
 from archtools.space.macro import FUSION_TAPS
 from archtools.space.shapes import propagate
 
+FIXED_PARTS = ("stem", "fusion", "head")
+"""Parts whose nodes are named ``<part>/...`` in a wired network (``network`` below)."""
+
+
+def candidate_prefix(layer: int, candidate: str) -> str:
+    """Prefix of the nodes of one candidate of one layer in a wired network."""
+    return f"l{layer}/{candidate}/"
+
+
+def add_name(layer: int, j: int) -> str:
+    """Name of the ``j``-th ``Add`` node (and its output) of a layer in a wired network."""
+    return f"l{layer}/sum{j}"
+
 
 class PartModels:
     """Exported part models of the space at one resolution, made on demand and kept.
@@ -108,11 +121,12 @@ class PartModels:
             for name in arch.layer_names(i):
                 key = candidate_key(ls, name)
                 model = self._get(key, partial(candidate_part, ls, name, 1, g))
-                outs.append(place(model, f"l{i}/{name}/", [x]))
+                outs.append(place(model, candidate_prefix(i, name), [x]))
             acc = outs[0]
             for j, o in enumerate(outs[1:]):
-                nodes.append(helper.make_node("Add", [acc, o], [f"l{i}/sum{j}"]))
-                acc = f"l{i}/sum{j}"
+                acc_next = add_name(i, j)
+                nodes.append(helper.make_node("Add", [acc, o], [acc_next], name=acc_next))
+                acc = acc_next
             x = acc
             if i in FUSION_TAPS:
                 taps.append(x)

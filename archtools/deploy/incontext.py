@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from archtools.deploy.compose import PartModels
+from archtools.deploy.compose import FIXED_PARTS, PartModels
 from archtools.deploy.latency import Protocol
 from archtools.errors import ArchtoolsError
 from archtools.flops.latency_table import (
@@ -72,12 +72,14 @@ IN_CONTEXT_PROTOCOL = Protocol(warmup=3, min_runs=10, max_runs=50, max_seconds=1
 """The end-to-end timing of each profiled network."""
 
 _LAYER = re.compile(r"^l(\d+)/(?:(sum)\d+$|([a-z0-9_]+)/)")
+"""Parses :func:`~archtools.deploy.compose.candidate_prefix` and :func:`~archtools.deploy.
+compose.add_name` (a test round-trips them)."""
 _KERNEL = "_kernel_time"
 
 
 def node_part(name: str) -> Part | None:
     """The part a node of a stitched network belongs to, from its name (None: not ours)."""
-    for kind in ("stem", "fusion", "head"):
+    for kind in FIXED_PARTS:
         if name.startswith(kind + "/"):
             return (kind, None, None)
     m = _LAYER.match(name)
