@@ -123,3 +123,35 @@ def test_cli_table_in_context_and_its_errors(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=300, env=env, check=False,
     )  # fmt: skip
     assert neg.returncode == 2 and "--in-context" in neg.stderr
+
+
+def test_correlate_measures_in_passes_and_states_their_agreement(
+    models: PartModels, tmp_path: Path
+) -> None:
+    import json
+    import warnings
+
+    from archtools.deploy.correlate import correlate, measure_in_passes, write_report
+    from archtools.flops.latency_table import ForeignTableWarning
+
+    space = SearchSpace.restricted(FEW)
+    archs = [("uniform" if i % 2 else "budget", a) for i, a in enumerate(space.sample(4, rng=2))]
+    table = LatencyTable.synthetic(SIZE, SIZE, 9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ForeignTableWarning)  # a synthetic table, on purpose
+        res, _ = correlate(4, SIZE, SIZE, 9, table=table, protocol=TINY, passes=3, archs=archs)
+    assert [r["compact_id"] for r in res.rows] == [a.compact_id() for _, a in archs]
+    for r, (_, a) in zip(res.rows, archs, strict=True):
+        assert len(r["pass_ms"]) == 3 and all(v > 0 for v in r["pass_ms"])
+        assert r["measured_ms"] == sorted(r["pass_ms"])[1]  # the median of the passes
+        assert r["table_ms"] == pytest.approx(table.predict_ms(a))
+    rep = res.repeatability()
+    assert rep is not None and rep["passes"] == 3
+    d = [(r["pass_ms"][1] - r["pass_ms"][0]) / r["pass_ms"][0] for r in res.rows]
+    assert rep["within_10pct"] == sum(abs(v) <= 0.1 for v in d)
+    files = write_report(res, table, str(tmp_path / "latency.md"))
+    text = (tmp_path / "latency.md").read_text()
+    assert "measured in 3 passes" in text and f"**{rep['within_10pct']} of 4**" in text
+    assert json.loads(Path(files[2]).read_text())["repeatability"]["passes"] == 3
+    with pytest.raises(Exception, match="--passes"):
+        measure_in_passes(2, lambda i: None, passes=0)  # type: ignore[arg-type,return-value]

@@ -287,6 +287,11 @@ def correlate(
     runs: int = typer.Option(30, "--runs", help="At most this many timed runs per network."),
     max_seconds: float = typer.Option(1.0, "--max-seconds", help="Time limit per network."),
     seed: int = typer.Option(0, "--seed", help="Sampling seed."),
+    passes: int = typer.Option(
+        2, "--passes", help="Measure every network this many times, every other pass in "
+        "reverse order (the median of the passes; with 2 or more the report states how well "
+        "two passes agree, the ceiling of any predictor's share within +-10 %).",
+    ),
     progress: bool | None = typer.Option(None, "--progress/--no-progress", help="Progress bar."),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
@@ -305,7 +310,7 @@ def correlate(
     bar, step = _progress(sys.stderr.isatty() if progress is None else progress)
     try:
         res, lut = run_correlate(n, h, w, keypoints, 1, lut, proto, seed,
-                                 step)  # type: ignore[arg-type]  # fmt: skip
+                                 step, passes)  # type: ignore[arg-type]  # fmt: skip
     finally:
         bar.close()  # type: ignore[attr-defined]
     written = write_report(res, lut, str(report))
@@ -314,6 +319,8 @@ def correlate(
     summary = [
         ("machine", d["machine_line"]),
         ("table within +-10 %", f"{d['within_10pct']} of {d['n']}"),
+        *([("pass 2 within +-10 % of pass 1", f"{d['repeatability']['within_10pct']} of "
+            f"{d['n']}")] if d["repeatability"] else []),
         ("wrote", ", ".join(written)),
     ]
     out = {k: v for k, v in d.items() if k != "rows"}

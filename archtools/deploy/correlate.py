@@ -8,6 +8,13 @@ Kendall correlations of each predictor with the measured latency, and for the ta
 prediction the share within +-10 %. :func:`write_report` writes the Markdown page, a scatter
 plot and the raw rows as JSON.
 
+The networks are measured in ``passes`` (default 2; :func:`measure_in_passes`), the second in
+reverse order, and each network's latency is the median of its passes' medians. The passes say
+how far one measurement of a network is from the next one on this machine
+(:meth:`Correlation.repeatability`): on a machine whose speed drifts by more than 10 % from
+minute to minute no table can be judged within +-10 % of a single measurement, and the report
+states that ceiling beside the table's figure.
+
 Example:
     >>> import numpy as np
     >>> round(spearman(np.array([1, 2, 3, 4]), np.array([1, 3, 2, 4])), 3)
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -28,7 +36,7 @@ import numpy as np
 
 from archtools.deploy.compose import PartModels
 from archtools.deploy.latency import Protocol
-from archtools.deploy.runtime import ort_session, torch_threads
+from archtools.deploy.runtime import Timing, ort_session, torch_threads
 from archtools.deploy.table import TABLE_PROTOCOL, build_table
 from archtools.errors import ArchtoolsError
 from archtools.flops import arch_cost
@@ -128,6 +136,30 @@ class Correlation:
                 "within_10pct": int((np.abs(e) <= 0.1).sum()), "error_quantiles": qs,
                 "affine": affine}  # fmt: skip
 
+    def repeatability(self) -> dict[str, Any] | None:
+        """How far a network's second pass is from its first: (pass 2 - pass 1) / pass 1.
+
+        ``within_10pct`` counts the networks whose two passes agree within +-10 %: the share
+        a perfect predictor would reach against a single measurement. None with one pass.
+
+        Example:
+            >>> from archtools.flops.machine import machine_info
+            >>> res = Correlation(32, 32, 9, machine_info("onnxruntime", 1), Protocol())
+            >>> res.rows = [{"pass_ms": [10.0, 10.5]}, {"pass_ms": [10.0, 12.0]}]
+            >>> r = res.repeatability()
+            >>> r["passes"], r["within_10pct"], round(r["median_abs"], 3)
+            (2, 1, 0.125)
+        """
+        if not self.rows or len(self.rows[0].get("pass_ms", [])) < 2:
+            return None
+        d = np.array([(r["pass_ms"][1] - r["pass_ms"][0]) / r["pass_ms"][0] for r in self.rows])
+        return {
+            "passes": len(self.rows[0]["pass_ms"]),
+            "within_10pct": int((np.abs(d) <= 0.1).sum()),
+            "median_abs": float(np.median(np.abs(d))),
+            "quantiles": {q: float(np.quantile(d, q / 100)) for q in (5, 50, 95)},
+        }
+
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON."""
         e = self.errors()
@@ -138,6 +170,7 @@ class Correlation:
             "within_10pct": int((np.abs(e) <= 0.1).sum()), "n": len(self.rows),
             "error_quantiles": {q: float(np.quantile(e, q / 100)) for q in (5, 25, 50, 75, 95)},
             "calibration": self.calibration() if len(self.rows) > 25 else None,
+            "repeatability": self.repeatability(),
             "wall_over_cpu": float(np.median([r["wall_ms"] / r["cpu_ms"] for r in self.rows])),
             "stats": self.stats(), "rows": self.rows,
         }  # fmt: skip
@@ -162,6 +195,36 @@ def sample_archs(
     return out
 
 
+def measure_in_passes(n: int, time_one: Callable[[int], Timing], passes: int = 2,
+                      progress: Callable[[int, int, int], None] | None = None,
+                      ) -> list[list[Timing]]:  # fmt: skip
+    """Time ``n`` things in ``passes`` passes, odd passes in reverse order; per thing its timings
+    in pass order. Whatever drifts during the run (the machine's speed) then reaches the first
+    and the last thing alike. ``progress(done, total, i)`` after each timing.
+
+    Example:
+        >>> from archtools.deploy.runtime import Timing
+        >>> order = []
+        >>> def one(i):
+        ...     order.append(i)
+        ...     return Timing(1, float(i), float(i), float(i), 0.0, float(i), 0.0)
+        >>> got = measure_in_passes(3, one, passes=2)
+        >>> order, [[t.median_ms for t in ts] for ts in got]
+        ([0, 1, 2, 2, 1, 0], [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])
+    """
+    if passes < 1:
+        raise ArchtoolsError(f"need at least one pass, got {passes}", where="--passes")
+    out: list[list[Timing]] = [[] for _ in range(n)]
+    done = 0
+    for p in range(passes):
+        for i in range(n) if p % 2 == 0 else reversed(range(n)):
+            out[i].append(time_one(i))
+            done += 1
+            if progress is not None:
+                progress(done, n * passes, i)
+    return out
+
+
 def correlate(
     n: int,
     height: int,
@@ -172,13 +235,20 @@ def correlate(
     protocol: Protocol = CORRELATE_PROTOCOL,
     seed: int = 0,
     progress: Callable[[int, int, str], None] | None = None,
+    passes: int = 2,
+    archs: list[tuple[str, Arch]] | None = None,
 ) -> tuple[Correlation, LatencyTable]:
     """Sample ``n`` architectures, measure them on ONNX Runtime, correlate the predictors.
 
-    A table is built at the resolution first (with the same protocol clock) unless given.
+    A table is built at the resolution first (with the same protocol clock) unless given. Each
+    network is measured in ``passes`` passes (:func:`measure_in_passes`); its latency is the
+    median of the passes' medians. ``archs`` (kind, architecture) pairs are measured instead
+    of ``n`` sampled ones (:func:`sample_archs`).
     """
-    if n < 4:
+    if (n if archs is None else len(archs)) < 4:
         raise ArchtoolsError(f"need at least 4 architectures, got {n}", where="--n")
+    if passes < 1:
+        raise ArchtoolsError(f"need at least one pass, got {passes}", where="--passes")
     pm = PartModels(height, width, keypoints, seed)
     if table is None:
         table = build_table(height, width, keypoints, "onnxruntime", threads,
@@ -189,23 +259,32 @@ def correlate(
     table.check_machine(here)
     res = Correlation(height, width, keypoints, here, protocol,
                       table_seconds=table.extra.get("seconds"), load=_load())  # fmt: skip
-    archs = sample_archs(n, height, width, keypoints, seed)
+    archs = sample_archs(n, height, width, keypoints, seed) if archs is None else archs
     x = np.random.default_rng(seed).standard_normal((1, 3, height, width)).astype(np.float32)
+
+    def time_one(i: int) -> Timing:
+        sess = ort_session(pm.network(archs[i][1]).SerializeToString(), threads)
+        return protocol.time(lambda: sess.run(None, {"image": x}))
+
+    def step(done: int, total: int, i: int) -> None:
+        if progress is not None:
+            progress(done, total, archs[i][0])
+
     with torch_threads(threads):
-        for i, (kind, a) in enumerate(archs):
-            sess = ort_session(pm.network(a).SerializeToString(), threads)
-            t = protocol.time(lambda s=sess: s.run(None, {"image": x}))
-            row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
-                                   "measured_ms": t.median_ms, "p90_ms": t.p90_ms,
-                                   "wall_ms": t.wall_median_ms,
-                                   "cpu_ms": t.cpu_median_ms}  # fmt: skip
-            for c in CONVENTIONS:
-                row[f"flops.{c}"] = arch_cost(a, height, width, keypoints, c).total_flops
-            row["params"] = arch_cost(a, height, width, keypoints).total_params
-            row["table_ms"] = table.predict_ms(a)
-            res.rows.append(row)
-            if progress is not None:
-                progress(i + 1, len(archs), kind)
+        timed = measure_in_passes(len(archs), time_one, passes, step)
+    for (kind, a), ts in zip(archs, timed, strict=True):
+        med = statistics.median
+        row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
+                               "measured_ms": med(t.median_ms for t in ts),
+                               "p90_ms": med(t.p90_ms for t in ts),
+                               "wall_ms": med(t.wall_median_ms for t in ts),
+                               "cpu_ms": med(t.cpu_median_ms for t in ts),
+                               "pass_ms": [t.median_ms for t in ts]}  # fmt: skip
+        for c in CONVENTIONS:
+            row[f"flops.{c}"] = arch_cost(a, height, width, keypoints, c).total_flops
+        row["params"] = arch_cost(a, height, width, keypoints).total_params
+        row["table_ms"] = table.predict_ms(a)
+        res.rows.append(row)
     res.load = f"{res.load} -> {_load()}"
     return res, table
 
@@ -261,6 +340,20 @@ def _context_line(table: Any) -> str:
             f"{ctx['unseen_factor']}; {ctx['seconds']} s more)")  # fmt: skip
 
 
+def _repeat_lines(rep: dict[str, Any] | None, n: int) -> list[str]:
+    """The measurement's own spread: the ceiling of any predictor's share within +-10 %."""
+    if rep is None:
+        return ["- measured in one pass: the measurement's own spread is not known (`--passes`)"]
+    q = rep["quantiles"]
+    return [
+        f"- the measurement itself: each network measured in {rep['passes']} passes (the "
+        f"second in reverse order); pass 2 within +-10 % of pass 1 for **{rep['within_10pct']} "
+        f"of {n}** (median |difference| {rep['median_abs']:.1%}; 5 % {q[5]:+.1%}, median "
+        f"{q[50]:+.1%}, 95 % {q[95]:+.1%}). A perfect predictor, judged against one pass, would "
+        "reach about that share: below 90 the machine's drift, not the table, sets the limit",
+    ]
+
+
 def _calibration_lines(cal: dict[str, Any] | None) -> list[str]:
     if cal is None:
         return []
@@ -299,7 +392,9 @@ def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str
         f"- resolution {res.height}x{res.width}, K = {res.keypoints}, batch 1, ONNX Runtime, "
         f"1 intra-op thread; {res.protocol.clock} clock; per architecture "
         f"{res.protocol.warmup} warm-up runs then {res.protocol.min_runs}-"
-        f"{res.protocol.max_runs} runs within {res.protocol.max_seconds} s, median",
+        f"{res.protocol.max_runs} runs within {res.protocol.max_seconds} s, median; "
+        f"{len(res.rows[0].get('pass_ms', [0])) if res.rows else 1} pass(es), the median of "
+        "the passes' medians",
         f"- architectures: {d['n']} ({sum(r['kind'] == 'uniform' for r in res.rows)} uniform "
         f"over the space, the rest uniform under the paper's 5 and 10 GFLOPs budgets scaled by "
         "pixel count)",
@@ -329,6 +424,7 @@ def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str
         f"budgeted ones {np.median(e[kinds == 'budget']):+.1%}",
         f"- each run timed on both clocks: median wall / cpu time per architecture "
         f"{d['wall_over_cpu']:.2f} (the time the thread waited, preempted, on the loaded machine)",
+        *_repeat_lines(d["repeatability"], d["n"]),
         *_calibration_lines(d["calibration"]),
         "",
         f"![measured against predicted]({png_name})",
