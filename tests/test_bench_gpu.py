@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from warm import CLI, Completed, run_code
 
 from archtools.bench import gpu
 
 
-def _bench_gpu(*args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "archtools", "bench", "gpu", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+def _bench_gpu(*args: str) -> Completed:
+    """``archtools bench gpu ARGS`` in its own process (a warm fork, tests/warm.py)."""
+    return run_code(CLI, "bench", "gpu", *args, timeout=900)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="the note is for machines without CUDA")

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -14,6 +12,7 @@ from typing import Any
 import pandas as pd
 import pytest
 import torch
+from warm import CLI, start_code
 
 from archtools.cli.main import main
 from archtools.errors import ArchtoolsError, ArchtoolsFailure
@@ -127,9 +126,8 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path: Path) -> None:
     run = tmp_path / "run"
     cfg = {**TINY, "steps": 40, "checkpoint_every": 100, "log_every": 1}
     sets = [x for k, v in cfg.items() for x in ("--set", f"{k}={json.dumps(v)}")]
-    cmd = [sys.executable, "-m", "archtools", "search", "--out", str(run), *sets]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    # `archtools search` in a real process (a warm fork: tests/warm.py)
+    proc = start_code(CLI, "search", "--out", str(run), *sets, env={"OMP_NUM_THREADS": "1"})
     scalars = run / "scalars.csv"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
@@ -137,9 +135,9 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path: Path) -> None:
             break
         time.sleep(0.05)
     assert proc.poll() is None, "the search ended before SIGTERM"
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1 and b"stopped by SIGTERM" in err, err
+    os.kill(proc.pid, signal.SIGTERM)
+    err = proc.result(timeout=120).stderr
+    assert proc.returncode == 1 and "stopped by SIGTERM" in err, err
     stopped = json.loads((run / "run.json").read_text())
     at = load_checkpoint(last_checkpoint_path(run))["step"]
     assert stopped["status"] == "stopped" and stopped["steps_done"] == at and 3 <= at < 40

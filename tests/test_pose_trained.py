@@ -1,13 +1,13 @@
-"""End to end: a network trained briefly on synthetic data beats a random one (real CLI runs)."""
+"""End to end: a network trained briefly on synthetic data beats a random one (real CLI runs,
+each its own process: warm forks, tests/warm.py)."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from warm import CLI, run_code
 
 from archtools.data.synthetic import write_descriptor
 from archtools.space import Arch, mask_from_names
@@ -18,9 +18,7 @@ TRAIN_STEPS = 150
 
 
 def _cli(*args: str) -> str:
-    res = subprocess.run(
-        [sys.executable, "-m", "archtools", *args], capture_output=True, text=True, check=False
-    )
+    res = run_code(CLI, *args)
     assert res.returncode == 0, res.stderr
     return res.stdout
 

@@ -1,6 +1,7 @@
 """Resume is exact at every moment: a search killed at each phase the loop's hooks reach.
 
-A real subprocess runs a 2-step 32x32 search (restricted candidates, a checkpoint every step)
+A real child process (a warm fork, :mod:`warm`: the interpreter's imports done once) runs a
+2-step 32x32 search (restricted candidates, a checkpoint every step)
 and sends itself SIGTERM or SIGKILL from a hook at one phase: inside a step (its weights batch),
 between the weights and the architecture step, after the last step, during the final
 discretisation and between ``final_spec.json`` and ``run.json``. ``archtools search --resume``
@@ -12,14 +13,12 @@ is named ``run`` so that the spec's provenance (the run's name) is the same.
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
+from warm import Completed, run_code
 
 from archtools.cli.main import main
 
@@ -62,17 +61,15 @@ PHASES = [
 ]
 
 
-def _run_child(out: Path, phase: str, sig: str) -> subprocess.CompletedProcess[bytes]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-c", CHILD, str(out), phase, sig, json.dumps(TINY)]
-    return subprocess.run(cmd, capture_output=True, env=env, timeout=900, check=False)
+def _run_child(out: Path, phase: str, sig: str) -> Completed:
+    return run_code(CHILD, str(out), phase, sig, json.dumps(TINY), env={"OMP_NUM_THREADS": "1"})
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
     out = tmp_path_factory.mktemp("reference") / "run"
     done = _run_child(out, "never", "SIGTERM")
-    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
     return {name: (out / name).read_bytes() for name in COMPARED}
 
@@ -84,7 +81,7 @@ def test_resume_after_a_kill_ends_as_the_uninterrupted_run(
 ) -> None:
     out = tmp_path / "run"
     killed = _run_child(out, phase, sig)
-    err = killed.stderr.decode()
+    err = killed.stderr
     if sig == "SIGKILL":
         assert killed.returncode == -signal.SIGKILL, err[-2000:]
     elif phase in ("discretize", "report"):  # after the loop: the default action, no handler

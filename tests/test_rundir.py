@@ -13,6 +13,7 @@ from typing import Any
 
 import pandas as pd
 import pytest
+from warm import CLI, start_code
 
 from archtools.cli.main import main
 from archtools.errors import ArchtoolsError
@@ -82,16 +83,13 @@ def test_the_lock_of_a_killed_process_does_not_block(tmp_path: Path) -> None:
 def test_two_concurrent_searches_on_one_directory(tmp_path: Path) -> None:
     run = tmp_path / "run"
     steps = 12
-    cmd = [sys.executable, "-m", "archtools", "search", "--out", str(run), "--steps", str(steps),
-           "--format", "json", *_sets(TINY)]  # fmt: skip
-    procs = [
-        subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
-        for _ in range(2)
-    ]
-    outs = [p.communicate(timeout=300) for p in procs]
-    codes = sorted(p.returncode for p in procs)
+    args = ["search", "--out", str(run), "--steps", str(steps), "--format", "json", *_sets(TINY)]
+    # two `archtools search` processes at once (warm forks: tests/warm.py)
+    procs = [start_code(CLI, *args, env=ENV) for _ in range(2)]
+    outs = [p.result(timeout=300) for p in procs]
+    codes = sorted(o.returncode for o in outs)
     assert codes == [0, 2], outs
-    refused = next(err for p, (_, err) in zip(procs, outs, strict=True) if p.returncode == 2)
+    refused = next(o.stderr for o in outs if o.returncode == 2)
     assert "in use by pid" in refused or "already holds a run" in refused, refused
     assert "Traceback" not in refused and len(refused.strip().splitlines()) == 1
     for name, per_step in (("gates.csv", 16 * 2 + 1), ("scalars.csv", 1)):

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -15,6 +13,7 @@ import pandas as pd
 import pytest
 import torch
 from typer.testing import CliRunner
+from warm import CLI, start_code
 
 from archtools.cli.main import app, main
 from archtools.errors import ArchtoolsFailure
@@ -148,9 +147,9 @@ def _rows_per_step(path: Path) -> pd.Series:
 
 def test_sigkill_and_resume_log_every_step_once(straight_run: Path, tmp_path: Path) -> None:
     run = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "archtools", "search", "--out", str(run), *_set_flags(REPRO)]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    # `archtools search` in a real process (a warm fork: tests/warm.py)
+    proc = start_code(CLI, "search", "--out", str(run), *_set_flags(REPRO),
+                      env={"OMP_NUM_THREADS": "1"})  # fmt: skip
     scalars, ck = run / "scalars.csv", last_checkpoint_path(run)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
@@ -158,9 +157,9 @@ def test_sigkill_and_resume_log_every_step_once(straight_run: Path, tmp_path: Pa
         if ck.is_file() and rows >= 8:
             break
         time.sleep(0.02)
-    assert proc.poll() is None, f"the search ended before it could be killed: {proc.stderr}"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    assert proc.poll() is None, f"the search ended before it could be killed: {proc.stderr_text()}"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.result(timeout=120)
     killed_at = load_checkpoint(ck)["step"]
     logged = _rows_per_step(scalars).index.max()
     assert 0 < killed_at < REPRO["steps"] and logged >= killed_at
