@@ -117,8 +117,10 @@ def test_histogram_budget_labels_do_not_cross_the_curve(monkeypatch: pytest.Monk
         save(self, *args, **kwargs)
 
     monkeypatch.setattr(Figure, "savefig", keep)
-    budgets = [b * GFLOP for b in (0.3, 0.6, 1.2)]
-    dist = flops_distribution(None, 256, 256, 9, budgets=budgets)
+    # 64 x 64 and 256 x 256's budgets of 0.3, 0.6, 1.2 GFLOPs scaled by pixel count: the same
+    # curve up to the FLOPs axis's unit, in a tenth of the time of the exact distribution at 256
+    budgets = [b * GFLOP / 16 for b in (0.3, 0.6, 1.2)]
+    dist = flops_distribution(None, 64, 64, 9, budgets=budgets)
     png = histogram_png(dist, budgets, 100)
     assert png.startswith(b"\x89PNG")
     (fig,) = drawn
