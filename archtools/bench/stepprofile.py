@@ -11,7 +11,10 @@ timed ones):
   into classes (:data:`OP_CLASSES`): convolutions and matrix products (the arithmetic),
   batch-norm / SiLU / elementwise passes, copies, and the rest of the step's wall time
   (Python, autograd bookkeeping, and native kernels called outside aten, such as
-  :mod:`archtools.nn.fused.kernels`, timed separately by kind as ``native_<kind>``).
+  :mod:`archtools.nn.fused.kernels`, timed separately by kind as ``native_<kind>``). The self
+  times come from the profiler's raw events (:func:`self_times`), the numbers
+  ``key_averages()`` gives, without building its Python event objects: for a naive supernet
+  step (130,000 events) 0.4 s instead of 9 s.
 
 Example:
     >>> import torch
@@ -97,6 +100,50 @@ def live_peak_bytes(step: Callable[[], Any]) -> int:
     return state["peak"]
 
 
+_NOT_EVENTS = frozenset({
+    "[memory]", "[OutOfMemory]", "profiler::_record_function_enter",
+    "profiler::_record_function_enter_new", "profiler::_record_function_exit", "aten::is_leaf",
+    "aten::output_nr", "aten::_version",
+})  # fmt: skip
+"""Names the profiler's own event list leaves out (``torch.autograd.profiler_util``)."""
+
+
+def self_times(prof: Any) -> dict[str, float]:
+    """Self CPU time (microseconds) per op name of a finished ``torch.profiler.profile``.
+
+    What ``{e.key: e.self_cpu_time_total for e in prof.key_averages()}`` gives (a test checks
+    it), computed from the raw events: per thread, the synchronous CPU events sorted by start
+    (longer first), each one's children are the events nested in it, and its self time is its
+    duration less its children's, as ``torch.autograd.profiler_util.EventList`` nests them.
+    """
+    from torch.autograd import DeviceType
+
+    per_thread: dict[int, list[tuple[int, int, str]]] = {}
+    for e in prof.profiler.kineto_results.events():
+        name = e.name()
+        if (name in _NOT_EVENTS or e.is_async() or e.device_type() != DeviceType.CPU
+                or e.start_thread_id() != e.end_thread_id() or e.is_hidden_event()):  # fmt: skip
+            continue
+        per_thread.setdefault(e.start_thread_id(), []).append((e.start_ns(), e.end_ns(), name))
+    out: dict[str, float] = {}
+    for events in per_thread.values():
+        events.sort(key=lambda t: (t[0], -t[1]))
+        stack: list[list[Any]] = []  # [end, name, self ns]
+
+        def close(item: list[Any]) -> None:
+            out[item[1]] = out.get(item[1], 0.0) + item[2] / 1000.0
+
+        for start, end, name in events:
+            while stack and (start >= stack[-1][0] or end > stack[-1][0]):
+                close(stack.pop())
+            if stack:
+                stack[-1][2] -= end - start
+            stack.append([end, name, end - start])
+        while stack:
+            close(stack.pop())
+    return out
+
+
 def op_breakdown(
     step: Callable[[], Any], native: Callable[[], dict[str, float]] | None = None
 ) -> dict[str, float]:
@@ -121,10 +168,9 @@ def op_breakdown(
     after = native() if native is not None else {}
     out = {k: 0.0 for k in (*OP_CLASSES, "other_ops")}
     lookup = {name: cls for cls, names in OP_CLASSES.items() for name in names}
-    for ev in prof.key_averages():
-        if not ev.key.startswith("aten::"):
-            continue
-        out[lookup.get(ev.key, "other_ops")] += ev.self_cpu_time_total / 1e6
+    for name, us in self_times(prof).items():
+        if name.startswith("aten::"):
+            out[lookup.get(name, "other_ops")] += us / 1e6
     for kind, seconds in after.items():
         out[f"native_{kind}"] = seconds - before.get(kind, 0.0)
     out["other"] = max(0.0, wall - sum(out.values()))
