@@ -153,5 +153,31 @@ def test_correlate_measures_in_passes_and_states_their_agreement(
     text = (tmp_path / "latency.md").read_text()
     assert "measured in 3 passes" in text and f"**{rep['within_10pct']} of 4**" in text
     assert json.loads(Path(files[2]).read_text())["repeatability"]["passes"] == 3
+    assert res.checks == [] and res.drift() is None  # a table of parts alone: nothing to check
+    assert "drift since the table was built: not checked" in text
     with pytest.raises(Exception, match="--passes"):
         measure_in_passes(2, lambda i: None, passes=0)  # type: ignore[arg-type,return-value]
+
+
+def test_correlate_checks_the_drift_on_the_tables_own_networks(models: PartModels) -> None:
+    from archtools.deploy.correlate import correlate
+
+    space = SearchSpace.restricted(FEW)
+    base = replace(LatencyTable.synthetic(SIZE, SIZE, 9), backend="onnxruntime")
+    table = refine_in_context(base, models, n=2, runs=2, protocol=TINY, space=space)
+    archs = [("uniform", a) for a in space.sample(4, rng=5)]
+    with pytest.warns(Warning):  # the synthetic table's machine line is not this machine's
+        res, _ = correlate(4, SIZE, SIZE, 9, table=table, protocol=TINY, passes=2, archs=archs)
+    assert len(res.checks) == 3 and all(f > 0 for f in res.checks)  # before, between, after
+    mean = ((res.checks[0] + res.checks[1]) / 2 + (res.checks[1] + res.checks[2]) / 2) / 2
+    for r in res.rows:
+        assert r["drift"] == pytest.approx(mean)
+        assert r["table_ms_drift"] == pytest.approx(r["table_ms"] * mean)
+    d = res.drift()
+    assert d is not None and d["checks"] == res.checks
+    e = [(r["table_ms_drift"] - r["measured_ms"]) / r["measured_ms"] for r in res.rows]
+    assert d["within_10pct"] == sum(abs(v) <= 0.1 for v in e)
+    with pytest.warns(Warning):
+        off, _ = correlate(4, SIZE, SIZE, 9, table=table, protocol=TINY, passes=1, archs=archs,
+                           drift=False)  # fmt: skip
+    assert off.checks == [] and "drift" not in off.rows[0]

@@ -292,6 +292,11 @@ def correlate(
         "reverse order (the median of the passes; with 2 or more the report states how well "
         "two passes agree, the ceiling of any predictor's share within +-10 %).",
     ),
+    drift: bool = typer.Option(
+        True, "--drift/--no-drift", help="With a table measured in context: re-measure up to 8 "
+        "of its networks before each pass and after the last, and report the prediction times "
+        "how much slower or faster the machine runs now than when the table was built.",
+    ),
     progress: bool | None = typer.Option(None, "--progress/--no-progress", help="Progress bar."),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
@@ -310,7 +315,7 @@ def correlate(
     bar, step = _progress(sys.stderr.isatty() if progress is None else progress)
     try:
         res, lut = run_correlate(n, h, w, keypoints, 1, lut, proto, seed,
-                                 step, passes)  # type: ignore[arg-type]  # fmt: skip
+                                 step, passes, drift=drift)  # type: ignore[arg-type]  # fmt: skip
     finally:
         bar.close()  # type: ignore[attr-defined]
     written = write_report(res, lut, str(report))
@@ -321,6 +326,8 @@ def correlate(
         ("table within +-10 %", f"{d['within_10pct']} of {d['n']}"),
         *([("pass 2 within +-10 % of pass 1", f"{d['repeatability']['within_10pct']} of "
             f"{d['n']}")] if d["repeatability"] else []),
+        *([("x the drift: within +-10 %", f"{d['drift']['within_10pct']} of {d['n']}")]
+          if d["drift"] else []),
         ("wrote", ", ".join(written)),
     ]
     out = {k: v for k, v in d.items() if k != "rows"}

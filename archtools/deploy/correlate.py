@@ -15,6 +15,14 @@ how far one measurement of a network is from the next one on this machine
 minute to minute no table can be judged within +-10 % of a single measurement, and the report
 states that ceiling beside the table's figure.
 
+A table measured in context (``--in-context``) records its networks and their end-to-end
+latency when it was built. Before each pass and after the last one, up to
+:data:`DRIFT_REFERENCES` of them are measured again (:func:`drift_checks`); the median of now /
+then is how much faster or slower the machine runs now than when the table was built, and the
+report gives the table's share within +-10 % beside the same prediction times that factor
+(``table_ms_drift``). The factor comes from the table's own networks only, never from the
+architectures judged.
+
 Example:
     >>> import numpy as np
     >>> round(spearman(np.array([1, 2, 3, 4]), np.array([1, 3, 2, 4])), 3)
@@ -50,6 +58,8 @@ from archtools.space.arch import Arch
 PAPER_BUDGETS_GFLOPS_512 = (5.0, 10.0)
 """The paper's budgets, GFLOPs at 512 x 512 (scaled by pixel count to other resolutions)."""
 CORRELATE_PROTOCOL = Protocol(warmup=2, min_runs=5, max_runs=30, max_seconds=1.0)
+DRIFT_REFERENCES = 8
+"""The table's in-context networks measured again at each drift check."""
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -93,6 +103,8 @@ class Correlation:
     rows: list[dict[str, Any]] = field(default_factory=list)
     table_seconds: float | None = None
     load: str = ""
+    checks: list[float] = field(default_factory=list)
+    """Drift factors (now / when the table was built), before each pass and after the last."""
 
     def predictors(self) -> list[str]:
         """Predictor columns: every FLOPs dialect, params, the table's prediction."""
@@ -136,6 +148,18 @@ class Correlation:
                 "within_10pct": int((np.abs(e) <= 0.1).sum()), "error_quantiles": qs,
                 "affine": affine}  # fmt: skip
 
+    def drift(self) -> dict[str, Any] | None:
+        """The table's prediction times the machine's drift factor (:func:`drift_checks`)
+        against the measured latency; None when the table records no networks to check."""
+        if not self.checks or not self.rows or "table_ms_drift" not in self.rows[0]:
+            return None
+        e = np.array([(r["table_ms_drift"] - r["measured_ms"]) / r["measured_ms"]
+                      for r in self.rows])  # fmt: skip
+        return {
+            "checks": self.checks, "within_10pct": int((np.abs(e) <= 0.1).sum()),
+            "error_quantiles": {q: float(np.quantile(e, q / 100)) for q in (5, 50, 95)},
+        }  # fmt: skip
+
     def repeatability(self) -> dict[str, Any] | None:
         """How far a network's second pass is from its first: (pass 2 - pass 1) / pass 1.
 
@@ -170,7 +194,7 @@ class Correlation:
             "within_10pct": int((np.abs(e) <= 0.1).sum()), "n": len(self.rows),
             "error_quantiles": {q: float(np.quantile(e, q / 100)) for q in (5, 25, 50, 75, 95)},
             "calibration": self.calibration() if len(self.rows) > 25 else None,
-            "repeatability": self.repeatability(),
+            "repeatability": self.repeatability(), "drift": self.drift(),
             "wall_over_cpu": float(np.median([r["wall_ms"] / r["cpu_ms"] for r in self.rows])),
             "stats": self.stats(), "rows": self.rows,
         }  # fmt: skip
@@ -197,10 +221,12 @@ def sample_archs(
 
 def measure_in_passes(n: int, time_one: Callable[[int], Timing], passes: int = 2,
                       progress: Callable[[int, int, int], None] | None = None,
+                      between: Callable[[], None] | None = None,
                       ) -> list[list[Timing]]:  # fmt: skip
     """Time ``n`` things in ``passes`` passes, odd passes in reverse order; per thing its timings
     in pass order. Whatever drifts during the run (the machine's speed) then reaches the first
-    and the last thing alike. ``progress(done, total, i)`` after each timing.
+    and the last thing alike. ``progress(done, total, i)`` after each timing; ``between()``
+    before each pass and after the last.
 
     Example:
         >>> from archtools.deploy.runtime import Timing
@@ -217,12 +243,43 @@ def measure_in_passes(n: int, time_one: Callable[[int], Timing], passes: int = 2
     out: list[list[Timing]] = [[] for _ in range(n)]
     done = 0
     for p in range(passes):
+        if between is not None:
+            between()
         for i in range(n) if p % 2 == 0 else reversed(range(n)):
             out[i].append(time_one(i))
             done += 1
             if progress is not None:
                 progress(done, n * passes, i)
+    if between is not None:
+        between()
     return out
+
+
+def drift_checks(table: LatencyTable, time_arch: Callable[[Arch], float],
+                 limit: int = DRIFT_REFERENCES) -> float | None:  # fmt: skip
+    """How much slower (> 1) or faster the machine runs now than when ``table`` was built: the
+    median over its first ``limit`` in-context networks of the latency ``time_arch`` measures
+    now over the one the table recorded. None for a table that records no networks.
+
+    Example:
+        >>> from dataclasses import replace
+        >>> from archtools.space import Arch
+        >>> nets = [{"compact_id": Arch((1 << 18,) * 16, k).compact_id(), "measured_ms": 10.0}
+        ...         for k in range(3)]
+        >>> t = LatencyTable.synthetic(32, 32, 9)
+        >>> t = replace(t, extra={"in_context": {"per_network": nets}})
+        >>> drift_checks(t, lambda a: 12.0 + a.fusion)
+        1.3
+        >>> drift_checks(LatencyTable.synthetic(32, 32, 9), lambda a: 1.0) is None
+        True
+    """
+    ctx = table.extra.get("in_context")
+    nets = ctx.get("per_network", []) if isinstance(ctx, dict) else []
+    if not nets:
+        return None
+    ratios = [time_arch(Arch.from_compact_id(r["compact_id"])) / float(r["measured_ms"])
+              for r in nets[:limit]]  # fmt: skip
+    return float(statistics.median(ratios))
 
 
 def correlate(
@@ -237,13 +294,15 @@ def correlate(
     progress: Callable[[int, int, str], None] | None = None,
     passes: int = 2,
     archs: list[tuple[str, Arch]] | None = None,
+    drift: bool = True,
 ) -> tuple[Correlation, LatencyTable]:
     """Sample ``n`` architectures, measure them on ONNX Runtime, correlate the predictors.
 
     A table is built at the resolution first (with the same protocol clock) unless given. Each
     network is measured in ``passes`` passes (:func:`measure_in_passes`); its latency is the
     median of the passes' medians. ``archs`` (kind, architecture) pairs are measured instead
-    of ``n`` sampled ones (:func:`sample_archs`).
+    of ``n`` sampled ones (:func:`sample_archs`). With ``drift`` and a table measured in
+    context, the drift checks (:func:`drift_checks`) run before each pass and after the last.
     """
     if (n if archs is None else len(archs)) < 4:
         raise ArchtoolsError(f"need at least 4 architectures, got {n}", where="--n")
@@ -270,8 +329,17 @@ def correlate(
         if progress is not None:
             progress(done, total, archs[i][0])
 
+    def time_arch(a: Arch) -> float:
+        sess = ort_session(pm.network(a).SerializeToString(), threads)
+        return protocol.time(lambda: sess.run(None, {"image": x})).median_ms
+
+    def check() -> None:
+        f = drift_checks(table, time_arch) if drift else None
+        if f is not None:
+            res.checks.append(f)
+
     with torch_threads(threads):
-        timed = measure_in_passes(len(archs), time_one, passes, step)
+        timed = measure_in_passes(len(archs), time_one, passes, step, between=check)
     for (kind, a), ts in zip(archs, timed, strict=True):
         med = statistics.median
         row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
@@ -284,6 +352,10 @@ def correlate(
             row[f"flops.{c}"] = arch_cost(a, height, width, keypoints, c).total_flops
         row["params"] = arch_cost(a, height, width, keypoints).total_params
         row["table_ms"] = table.predict_ms(a)
+        if len(res.checks) == passes + 1:  # the drift around each of its passes, averaged
+            row["drift"] = statistics.fmean((res.checks[p] + res.checks[p + 1]) / 2
+                                            for p in range(passes))  # fmt: skip
+            row["table_ms_drift"] = row["table_ms"] * row["drift"]
         res.rows.append(row)
     res.load = f"{res.load} -> {_load()}"
     return res, table
@@ -351,6 +423,22 @@ def _repeat_lines(rep: dict[str, Any] | None, n: int) -> list[str]:
         f"of {n}** (median |difference| {rep['median_abs']:.1%}; 5 % {q[5]:+.1%}, median "
         f"{q[50]:+.1%}, 95 % {q[95]:+.1%}). A perfect predictor, judged against one pass, would "
         "reach about that share: below 90 the machine's drift, not the table, sets the limit",
+    ]
+
+
+def _drift_lines(drift: dict[str, Any] | None, n: int) -> list[str]:
+    """The prediction against the machine's speed now (the table's own networks re-measured)."""
+    if drift is None:
+        return ["- the machine's drift since the table was built: not checked (a table measured "
+                "in context records the networks to re-measure)"]  # fmt: skip
+    q = drift["error_quantiles"]
+    factors = ", ".join(f"x{f:.2f}" for f in drift["checks"])
+    return [
+        f"- the machine's drift since the table was built: the table's own in-context networks "
+        f"(up to {DRIFT_REFERENCES}), re-measured before each pass and after the last, ran at "
+        f"{factors} of their latency then (median of now / then); the table's prediction times "
+        f"that factor is within +-10 % for **{drift['within_10pct']} of {n}** (error 5 % "
+        f"{q[5]:+.1%}, median {q[50]:+.1%}, 95 % {q[95]:+.1%})",
     ]
 
 
@@ -425,6 +513,7 @@ def report_markdown(res: Correlation, png_name: str, table: LatencyTable) -> str
         f"- each run timed on both clocks: median wall / cpu time per architecture "
         f"{d['wall_over_cpu']:.2f} (the time the thread waited, preempted, on the loaded machine)",
         *_repeat_lines(d["repeatability"], d["n"]),
+        *_drift_lines(d["drift"], d["n"]),
         *_calibration_lines(d["calibration"]),
         "",
         f"![measured against predicted]({png_name})",
