@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.archtools-installed
 
-.PHONY: demo test test-fast lint typecheck bench reports clean
+.PHONY: demo test test-durations test-fast lint typecheck bench reports clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,10 @@ PYTEST_ARGS ?=
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_PARALLEL) $(PYTEST_ARGS)
+
+# Rewrite tests/durations.json (each test's seconds; conftest.py starts the longest work first).
+test-durations: $(STAMP)
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) --write-durations tests/durations.json $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow" $(PYTEST_ARGS)

@@ -14,20 +14,53 @@
 * What many tests in several files read (the networks the FLOPs proofs count) is built once
   per process, as session-scoped fixtures here; those are not grouped (each of the two
   workers builds its own copy, so the proofs still spread over both).
+* The longest work goes first: xdist hands out work units (a group, or a test) in collection
+  order, so the tests are reordered by the units' expected seconds, longest first (the rule
+  that keeps two workers finishing together: a long test started last would run on alone).
+  The seconds are a past run's (``tests/durations.json``; ``make test-durations`` rewrites it,
+  through this file's ``--write-durations PATH``);
+  a test it does not list counts as a tenth of a second. Within a unit, and among equal
+  units, the collection order stays.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 _MADE_CACHE: list[str] = []
+_SECONDS: dict[str, float] = {}
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    """``--write-durations PATH``: the run's seconds per test, for the work order."""
+    parser.addoption("--write-durations", metavar="PATH", default=None,
+                     help="write each test's seconds (setup + call + teardown, 1 s and more) "
+                     "as JSON to PATH (tests/durations.json orders the work)")  # fmt: skip
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Each test's seconds, added up over its phases (under xdist: in the controller)."""
+    _SECONDS[report.nodeid] = _SECONDS.get(report.nodeid, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Write ``--write-durations`` (the controller or a run without workers; atomically)."""
+    path = session.config.getoption("--write-durations")
+    if not path or hasattr(session.config, "workerinput"):
+        return
+    data = {k: round(v, 1) for k, v in sorted(_SECONDS.items()) if v >= 1.0}
+    tmp = f"{path}.tmp"
+    Path(tmp).write_text(json.dumps(data, indent=0, sort_keys=True) + "\n")
+    os.replace(tmp, path)
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -81,6 +114,39 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item, keys in zip(items, uses, strict=True):
         if keys:
             item.add_marker(pytest.mark.xdist_group(root(keys[0])))
+    items[:] = longest_first(items, _expected_seconds())
+
+
+DURATIONS = Path(__file__).with_name("durations.json")
+"""Seconds per test id (setup + call + teardown) of a past run: the work order's estimate."""
+UNLISTED_S = 0.1
+
+
+def _expected_seconds() -> dict[str, float]:
+    try:
+        data = json.loads(DURATIONS.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {str(k): float(v) for k, v in data.items()} if isinstance(data, dict) else {}
+
+
+def _unit(item: pytest.Item) -> str:
+    """The work unit xdist's ``loadgroup`` hands out whole: the test's group, else the test."""
+    mark = item.get_closest_marker("xdist_group")
+    if mark is not None:
+        return "group:" + str(mark.args[0] if mark.args else mark.kwargs.get("name", ""))
+    return item.nodeid
+
+
+def longest_first(items: list[pytest.Item], seconds: dict[str, float]) -> list[pytest.Item]:
+    """``items`` with their work units in decreasing expected seconds (stable)."""
+    order: dict[str, int] = {}
+    cost: dict[str, float] = {}
+    for i, item in enumerate(items):
+        u = _unit(item)
+        order.setdefault(u, i)
+        cost[u] = cost.get(u, 0.0) + seconds.get(item.nodeid, UNLISTED_S)
+    return sorted(items, key=lambda it: (-cost[_unit(it)], order[_unit(it)]))
 
 
 @pytest.fixture(autouse=True)
