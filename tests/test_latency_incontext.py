@@ -181,3 +181,27 @@ def test_correlate_checks_the_drift_on_the_tables_own_networks(models: PartModel
         off, _ = correlate(4, SIZE, SIZE, 9, table=table, protocol=TINY, passes=1, archs=archs,
                            drift=False)  # fmt: skip
     assert off.checks == [] and "drift" not in off.rows[0]
+
+
+def test_in_context_entries_add_up_to_their_own_networks(models: PartModels) -> None:
+    """With the entries' means, a table's networks are predicted as overhead + scale x their
+    kernel time: every part counted once, a layer's adds as one add entry per extra candidate
+    (no identity skip here: a skip runs no kernel, so its key is never seen)."""
+    from archtools.flops.latency_table import add_key, fusion_key, head_key, stem_key
+
+    space = SearchSpace.restricted(["k3_e1_g3", "k3_e3_g5", "k5_e1_g3"])
+    base = replace(LatencyTable.synthetic(SIZE, SIZE, 9), backend="onnxruntime")
+    t = refine_in_context(base, models, n=3, runs=2, protocol=TINY, space=space)
+    info, s, e = t.extra["in_context"], t.shapes, t.entries
+    archs = space.sample(3, rng=info["seed"])
+    assert [a.compact_id() for a in archs] == [r["compact_id"] for r in info["per_network"]]
+    predicted = 0.0
+    for a in archs:
+        predicted += e[stem_key(s)].mean_ms + e[fusion_key(a.fusion, s)].mean_ms
+        predicted += e[head_key(s, 9)].mean_ms
+        for ls in s.layers:
+            names = a.layer_names(ls.layer.index)
+            predicted += sum(e[candidate_key(ls, n)].mean_ms for n in names)
+            predicted += (len(names) - 1) * e[add_key(ls)].mean_ms
+    kernels = sum(r["kernel_ms"] for r in info["per_network"])
+    assert predicted == pytest.approx(info["scale"] * kernels, rel=2e-3)

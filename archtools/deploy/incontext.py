@@ -18,9 +18,11 @@ came out 41 % under the measured latency (median over 100 architectures, AVX2 EP
    the median over the ``n`` networks of (measured - overhead entry) / (sum of its parts'
    kernel times), converts kernel time to latency.
 4. Each table key seen in context gets the mean, std and median of its in-context samples
-   times ``scale`` (layers of equal shapes share keys and pool their samples); a key never seen
-   gets its alone entry times the median in-context / alone ratio of the seen keys, times
-   ``scale``. The call overhead entry is kept.
+   times ``scale`` (layers of equal shapes share keys and pool their samples; a layer's adds
+   are one part of the profile, and its sample is their time over their number, since the
+   table's ``add`` entry is one add and a prediction counts one per extra candidate); a key
+   never seen gets its alone entry times the median in-context / alone ratio of the seen keys,
+   times ``scale``. The call overhead entry is kept.
 
 The refined table records how (``extra["in_context"]``): the networks, their measured and
 kernel-time sums, ``scale``, the keys seen and the factor for the others. Its accuracy is for
@@ -44,7 +46,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -210,6 +212,8 @@ def refine_in_context(
             parts = {p for r in per_run for p in r}
             med = {p: statistics.median(r.get(p, 0.0) for r in per_run) for p in parts}
             for p, ms in med.items():
+                if p[0] == "add":  # the layer's adds are one part: the table's entry is one add
+                    ms /= len(arch.layer_names(int(cast(int, p[1])))) - 1
                 samples.setdefault(_key(table, p, arch), []).append(ms)
             kernel = sum(med.values())
             nets.append({"compact_id": arch.compact_id(), "measured_ms": round(measured, 4),
