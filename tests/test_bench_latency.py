@@ -30,8 +30,9 @@ def test_latency_budget_bench_mechanics(tmp_path: Path) -> None:
     assert table.backend == "onnxruntime" and (table.height, table.width) == (32, 32)
     assert len(d["errors"]) == 4
     for r in d["errors"]:  # the error is the measured one against the table's prediction
-        assert r["error"] == pytest.approx((r["measured_ms"] - r["predicted_ms"])
-                                           / r["predicted_ms"], abs=2e-4)  # fmt: skip
+        m, p = r["measured_ms"], r["predicted_ms"]  # each rounded to 1e-4 ms, as the error
+        bound = 0.5e-4 * (1 + m / p) / (p - 0.5e-4) + 0.5e-4  # what the roundings can move
+        assert r["error"] == pytest.approx((m - p) / p, abs=bound)
     (r,) = d["results"]
     assert r["budget_ms"] == pytest.approx(0.5 * d["dearest_ms"], abs=1e-4)
     spec = load_spec(Path(r["run"]) / "final_spec.json")
