@@ -14,7 +14,7 @@ timed ones):
   :mod:`archtools.nn.fused.kernels`, timed separately by kind as ``native_<kind>``). The self
   times come from the profiler's raw events (:func:`self_times`), the numbers
   ``key_averages()`` gives, without building its Python event objects: for a naive supernet
-  step (130,000 events) 0.4 s instead of 9 s.
+  step (130,000 events) 0.6 s instead of about 9 s (AVX-512 EPYC, this round).
 
 Example:
     >>> import torch
@@ -100,14 +100,6 @@ def live_peak_bytes(step: Callable[[], Any]) -> int:
     return state["peak"]
 
 
-_NOT_EVENTS = frozenset({
-    "[memory]", "[OutOfMemory]", "profiler::_record_function_enter",
-    "profiler::_record_function_enter_new", "profiler::_record_function_exit", "aten::is_leaf",
-    "aten::output_nr", "aten::_version",
-})  # fmt: skip
-"""Names the profiler's own event list leaves out (``torch.autograd.profiler_util``)."""
-
-
 def self_times(prof: Any) -> dict[str, float]:
     """Self CPU time (microseconds) per op name of a finished ``torch.profiler.profile``.
 
@@ -117,11 +109,12 @@ def self_times(prof: Any) -> dict[str, float]:
     duration less its children's, as ``torch.autograd.profiler_util.EventList`` nests them.
     """
     from torch.autograd import DeviceType
+    from torch.autograd.profiler_util import _filter_name  # the names its event list leaves out
 
     per_thread: dict[int, list[tuple[int, int, str]]] = {}
     for e in prof.profiler.kineto_results.events():
         name = e.name()
-        if (name in _NOT_EVENTS or e.is_async() or e.device_type() != DeviceType.CPU
+        if (_filter_name(name) or e.is_async() or e.device_type() != DeviceType.CPU
                 or e.start_thread_id() != e.end_thread_id() or e.is_hidden_event()):  # fmt: skip
             continue
         per_thread.setdefault(e.start_thread_id(), []).append((e.start_ns(), e.end_ns(), name))

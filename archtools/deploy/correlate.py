@@ -321,25 +321,22 @@ def correlate(
     archs = sample_archs(n, height, width, keypoints, seed) if archs is None else archs
     x = np.random.default_rng(seed).standard_normal((1, 3, height, width)).astype(np.float32)
 
-    def time_one(i: int) -> Timing:
-        sess = ort_session(pm.network(archs[i][1]).SerializeToString(), threads)
+    def timing(a: Arch) -> Timing:
+        sess = ort_session(pm.network(a).SerializeToString(), threads)
         return protocol.time(lambda: sess.run(None, {"image": x}))
 
     def step(done: int, total: int, i: int) -> None:
         if progress is not None:
             progress(done, total, archs[i][0])
 
-    def time_arch(a: Arch) -> float:
-        sess = ort_session(pm.network(a).SerializeToString(), threads)
-        return protocol.time(lambda: sess.run(None, {"image": x})).median_ms
-
     def check() -> None:
-        f = drift_checks(table, time_arch) if drift else None
+        f = drift_checks(table, lambda a: timing(a).median_ms) if drift else None
         if f is not None:
             res.checks.append(f)
 
     with torch_threads(threads):
-        timed = measure_in_passes(len(archs), time_one, passes, step, between=check)
+        timed = measure_in_passes(len(archs), lambda i: timing(archs[i][1]), passes, step,
+                                  between=check)  # fmt: skip
     for (kind, a), ts in zip(archs, timed, strict=True):
         med = statistics.median
         row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),

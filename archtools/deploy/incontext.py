@@ -213,7 +213,7 @@ def refine_in_context(
             med = {p: statistics.median(r.get(p, 0.0) for r in per_run) for p in parts}
             for p, ms in med.items():
                 if p[0] == "add":  # the layer's adds are one part: the table's entry is one add
-                    ms /= len(arch.layer_names(int(cast(int, p[1])))) - 1
+                    ms /= len(arch.layer_names(cast(int, p[1]))) - 1
                 samples.setdefault(_key(table, p, arch), []).append(ms)
             kernel = sum(med.values())
             nets.append({"compact_id": arch.compact_id(), "measured_ms": round(measured, 4),
