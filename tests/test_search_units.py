@@ -216,8 +216,8 @@ def test_supernet_parameters_and_masks() -> None:
     assert int(sn.mask.sum()) == 15 * 3 + 1 and list(sn.net.layers[15].blocks) == ["skip"]
     w = sn.candidate_weights().detach()
     assert torch.allclose(w.sum(dim=1), torch.ones(16)) and float(w[15, 18]) == 1.0
-    assert float(sn.fusion_probs().sum()) == pytest.approx(1.0)
-    sample = sn.train().fusion_weights()
+    assert float(sn.fusion_probs().detach().sum()) == pytest.approx(1.0)
+    sample = sn.train().fusion_weights().detach()
     assert float(sample.sum()) == pytest.approx(1.0, abs=1e-6)
     assert not torch.equal(sample, sn.fusion_probs())  # Gumbel noise in training mode
 
