@@ -214,6 +214,36 @@ def test_measure_with_parts_and_table(torch_table: LatencyTable) -> None:
     assert m.rows()[-1][0] == "total (end to end)"
 
 
+def test_measure_repeats_back_to_back_and_states_their_agreement(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from archtools.cli.main import main
+    from archtools.deploy.latency import repeatability
+
+    m = measure_spec(_small_spec(), "torch", warmup=0, min_runs=2, max_runs=2, max_seconds=0.01,
+                     repeat=3)  # fmt: skip
+    assert len(m.repeats) == 3 and m.timing is m.repeats[0]
+    assert all(t.count == 2 for t in m.repeats)
+    spec = tmp_path / "spec.json"
+    save_spec(_small_spec(), spec)
+    with pytest.raises(SystemExit) as exc:
+        main(["latency", "measure", str(spec), "--backend", "torch", "--runs", "2", "--min-runs",
+              "1", "--warmup", "0", "--repeat", "4", "--format", "json"])  # fmt: skip
+    assert exc.value.code == 0
+    data = json.loads(capsys.readouterr().out)
+    ms = data["repeats_ms"]
+    assert len(ms) == 4 and ms[0] == data["latency"]["median_ms"]
+    want = sum(abs(ms[i + 1] / ms[i] - 1) <= 0.10 for i in range(len(ms) - 1))
+    r = data["repeatability"]
+    assert r["consecutive"] == 3 and r["within"] == want
+    assert r["spread"] == pytest.approx(max(ms) / min(ms) - 1)
+    med = sorted(ms)[1:3]
+    assert r["within_median"] == sum(abs(2 * v / sum(med) - 1) <= 0.10 for v in ms)
+    assert repeatability([10.0, 11.0, 12.5])["within"] == 1  # 11/10 - 1 = 10 %: inside the band
+    with pytest.raises(ArchtoolsError, match="at least 2"):
+        repeatability([1.0])
+
+
 def test_table_refuses_another_resolution(torch_table: LatencyTable) -> None:
     with pytest.raises(ArchtoolsError, match="32x32"):
         torch_table.check_resolution(64, 64, 9)
@@ -234,6 +264,7 @@ def test_cli_errors(tmp_path: Path, torch_table: LatencyTable,
     cases = [
         (["latency", "measure", str(spec), "--backend", "nope"], "--backend"),
         (["latency", "measure", str(spec), "--runs", "0"], "min runs"),
+        (["latency", "measure", str(spec), "--repeat", "0"], "--repeat"),
         (["latency", "measure", str(spec), "--table", str(_bad_table(tmp_path, torch_table))],
          "lut.json: $.entries"),
         (["latency", "table", "-o", str(tmp_path / "t.json"), "--threads", "0"], "--threads"),

@@ -154,6 +154,11 @@ def measure(
         None, "--table", help="Latency table (lut.json): print its prediction beside."
     ),
     clock: str = CLOCK_OPTION,
+    repeat: int = typer.Option(
+        1, "--repeat", help="Measure the network this many times back to back (each under the "
+        "whole protocol) and say how often one measurement is within +-10 % of the one before: "
+        "how far this machine lets any prediction be judged.",
+    ),
     step: int | None = ARCH_STEP_OPTION,
     fmt: Format = FORMAT_OPTION,
 ) -> None:
@@ -167,7 +172,7 @@ def measure(
     m = measure_spec(
         sp, _backend(backend), threads=threads, batch=batch_size, height=h, width=w,
         weights=weights, warmup=warmup, min_runs=min_runs, max_runs=runs,
-        max_seconds=max_seconds, breakdown=parts, table=lut, clock=clock,
+        max_seconds=max_seconds, breakdown=parts, table=lut, clock=clock, repeat=repeat,
     )  # fmt: skip
     t = m.timing
     summary = [
@@ -178,6 +183,16 @@ def measure(
                     f"{t.p90_ms:.3f}, mean {t.mean_ms:.3f}, std {t.std_ms:.3f} "
                     f"({t.count} runs, {t.seconds:.1f} s)"),
     ]  # fmt: skip
+    if m.repeats:
+        from archtools.deploy.latency import repeatability
+
+        r = repeatability([x.median_ms for x in m.repeats])
+        summary.append(("repeated", f"{len(m.repeats)} times back to back: medians "
+                        f"{', '.join(f'{x.median_ms:.3f}' for x in m.repeats)} ms"))
+        summary.append(("repeatability", f"{r['within']} of {r['consecutive']} within +-10 % of "
+                        f"the one before ({100 * r['share']:.0f} %), {r['within_median']} of "
+                        f"{len(m.repeats)} within +-10 % of their median; max / min "
+                        f"{1 + r['spread']:.3f}, cv {100 * r['cv']:.1f} %"))  # fmt: skip
     if m.parts:
         summary.append(("parts sum", f"{m.parts_sum_ms():.3f} ms (each part alone, call "
                                      "overhead counted once)"))  # fmt: skip

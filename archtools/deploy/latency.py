@@ -7,6 +7,12 @@ layer, fusion, head; for ONNX Runtime one call's overhead, measured on a trivial
 off each part and counted once) and, given a latency table, the table's prediction beside the
 measurement. Everything carries the machine line.
 
+``repeat`` measures the end-to-end network that many times back to back, each time under the
+whole protocol: :func:`repeatability` then says how often one such measurement is within +-10 %
+of the one just before. That share is the most any latency predictor can be shown to reach
+against a single measurement on this machine now (a machine whose speed drifts from one second
+to the next caps it below the share a table's goal asks for; see ``reports/latency-cpu.md``).
+
 Example:
     >>> from archtools.space import Arch
     >>> from archtools.spec import ArchSpec
@@ -18,7 +24,9 @@ Example:
 
 from __future__ import annotations
 
+import itertools
 import os
+import statistics
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,6 +96,8 @@ class Measurement:
         overhead: one runtime call's timing (with ``parts``).
         predicted: part -> table-predicted ms (with a table), plus ``total``.
         table_machine_ok: whether the table was measured on this machine line.
+        repeats: with ``repeat`` > 1, every back-to-back end-to-end timing (``timing`` is the
+            first).
     """
 
     spec_name: str
@@ -105,6 +115,7 @@ class Measurement:
     overhead: Timing | None = None
     predicted: dict[str, float] = field(default_factory=dict)
     table_machine_ok: bool | None = None
+    repeats: list[Timing] = field(default_factory=list)
 
     @property
     def machine_line(self) -> str:
@@ -136,6 +147,10 @@ class Measurement:
             d["predicted_ms"] = self.predicted
             d["prediction_error"] = round(self.prediction_error(), 6)
             d["table_machine_matches"] = self.table_machine_ok
+        if len(self.repeats) > 1:
+            ms = [round(t.median_ms, 4) for t in self.repeats]  # as the timings' own JSON
+            d["repeats_ms"] = ms
+            d["repeatability"] = repeatability(ms)
         return d
 
     def parts_sum_ms(self) -> float:
@@ -174,6 +189,41 @@ class Measurement:
         return [*cols, "predicted ms"] if self.predicted else cols
 
 
+def repeatability(medians: list[float], tolerance: float = 0.10) -> dict[str, Any]:
+    """How far each of several back-to-back measurements of one network is from the one before.
+
+    Args:
+        medians: the measurements' medians (ms), in the order they were taken (at least 2).
+        tolerance: the relative band (0.10: +-10 %).
+
+    Returns:
+        ``consecutive``: pairs compared; ``within``: pairs whose later one is within
+        ``tolerance`` of the earlier; ``share``: within / consecutive; ``spread``: max / min
+        - 1; ``cv``: std / mean; ``median_ms``: the median of the medians; ``within_median``:
+        measurements within ``tolerance`` of ``median_ms``, i.e. how many single measurements
+        a predictor that knew the network's typical latency exactly would be judged right on.
+
+    Example:
+        >>> r = repeatability([10.0, 10.5, 12.0, 11.9])
+        >>> r["within"], r["consecutive"], round(r["spread"], 2), r["within_median"]
+        (2, 3, 0.2, 3)
+    """
+    if len(medians) < 2:
+        raise ArchtoolsError(
+            f"need at least 2 measurements, got {len(medians)}", where="--repeat"
+        )
+    m = [float(v) for v in medians]
+    d = [b / a - 1 for a, b in itertools.pairwise(m)]
+    within = sum(abs(v) <= tolerance + 1e-12 for v in d)
+    mean, med = statistics.fmean(m), statistics.median(m)
+    return {
+        "consecutive": len(d), "within": within, "share": within / len(d),
+        "tolerance": tolerance, "spread": max(m) / min(m) - 1,
+        "cv": statistics.pstdev(m) / mean, "median_ms": med,
+        "within_median": sum(abs(v / med - 1) <= tolerance + 1e-12 for v in m),
+    }  # fmt: skip
+
+
 def measure_module(
     net: nn.Module,
     x: Tensor,
@@ -206,8 +256,12 @@ def measure_spec(
     exporter: str = TIMING_EXPORTER,
     clock: str = "wall",
     seed: int = 0,
+    repeat: int = 1,
 ) -> Measurement:
     """Measure a spec's network end to end (and per part, and against a table).
+
+    ``repeat`` > 1 measures the end-to-end network that many times back to back, each under the
+    whole protocol (:func:`repeatability` of ``Measurement.repeats``).
 
     Raises:
         ArchtoolsError: bad options, a missing backend, or a table of another resolution.
@@ -215,6 +269,8 @@ def measure_spec(
     check_backend(backend)
     if threads < 1 or batch < 1:
         raise ArchtoolsError(f"threads and batch must be >= 1 (got {threads}, {batch})")
+    if repeat < 1:
+        raise ArchtoolsError(f"must be >= 1, got {repeat}", where="--repeat")
     h = spec.input.height if height is None else height
     w = spec.input.width if width is None else width
     if table is not None:
@@ -230,7 +286,9 @@ def measure_spec(
     x = torch.randn(batch, 3, h, w, generator=torch.Generator().manual_seed(seed))
     cost = arch_cost(spec.to_arch(), h, w, spec.keypoints)
     with torch_threads(threads):
-        timing = proto.time(make_runner(net, (x,), backend, threads, exporter))
+        run_net = make_runner(net, (x,), backend, threads, exporter)
+        repeats = [proto.time(run_net) for _ in range(repeat)]
+        timing = repeats[0]
         parts: dict[str, Timing] = {}
         overhead = None
         if breakdown:
@@ -242,6 +300,7 @@ def measure_spec(
     m = Measurement(
         spec.name, spec.compact_id(), h, w, batch, backend, threads,
         cost.total_flops / 1e9, here, timing, proto, parts, overhead,
+        repeats=repeats if repeat > 1 else [],
     )  # fmt: skip
     if table is not None:
         m.table_machine_ok = table.check_machine(here)
