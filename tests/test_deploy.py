@@ -244,6 +244,57 @@ def test_measure_repeats_back_to_back_and_states_their_agreement(
         repeatability([1.0])
 
 
+class CpuEvent:
+    """A CPU stand-in for ``torch.cuda.Event`` (the CPU has no timing events): numbered in the
+    order made; ``elapsed_time`` is a figure no host clock gives (100 + the start's number), so
+    a timing that reports it can only have come from the events."""
+
+    made = 0
+    waits = 0
+
+    def __init__(self) -> None:
+        CpuEvent.made += 1
+        self.number = CpuEvent.made
+        self.recorded = False
+
+    def record(self) -> None:
+        self.recorded = True
+
+    def synchronize(self) -> None:
+        assert self.recorded
+        CpuEvent.waits += 1
+
+    def elapsed_time(self, end: CpuEvent) -> float:
+        assert self.recorded and end.recorded and end.number == self.number + 1
+        return 100.0 + self.number
+
+
+def test_cuda_clock_times_each_run_by_its_events_and_waits_for_it() -> None:
+    from archtools.deploy.runtime import time_runs
+
+    CpuEvent.made = CpuEvent.waits = 0
+    calls: list[int] = []
+    t = time_runs(lambda: calls.append(CpuEvent.made), warmup=2, min_runs=3, max_runs=3,
+                  max_seconds=10.0, clock="cuda", event=CpuEvent)  # fmt: skip
+    # 2 warm-ups each waited for (events 1, 2), then runs with events (3, 4), (5, 6), (7, 8)
+    assert len(calls) == 5 and CpuEvent.made == 8 and CpuEvent.waits == 5
+    assert calls[:2] == [0, 1] and calls[2:] == [4, 6, 8]  # a run's two events exist before it
+    assert t.clock == "cuda" and t.count == 3
+    assert (t.min_ms, t.median_ms) == (103.0, 105.0) and t.wall_median_ms < 100.0
+
+
+def test_measure_on_cuda_is_refused_without_one_and_runs_on_the_stand_in() -> None:
+    if not torch.cuda.is_available():
+        with pytest.raises(ArchtoolsError, match="CUDA is not available"):
+            measure_spec(_small_spec(), "torch", device="cuda", clock="cuda")
+    m = measure_spec(_small_spec(), "torch", warmup=0, min_runs=2, max_runs=2, max_seconds=0.01,
+                     clock="cuda", event=CpuEvent, breakdown=True)  # fmt: skip
+    assert m.timing.clock == "cuda" and m.timing.median_ms > 100.0
+    assert m.overhead is not None and all(p.clock == "cuda" for p in m.parts.values())
+    line = machine_line({**m.machine, "gpu": "NVIDIA H100"})
+    assert line.endswith("| NVIDIA H100") and not m.machine_line.endswith("H100")
+
+
 def test_table_refuses_another_resolution(torch_table: LatencyTable) -> None:
     with pytest.raises(ArchtoolsError, match="32x32"):
         torch_table.check_resolution(64, 64, 9)
@@ -265,6 +316,11 @@ def test_cli_errors(tmp_path: Path, torch_table: LatencyTable,
         (["latency", "measure", str(spec), "--backend", "nope"], "--backend"),
         (["latency", "measure", str(spec), "--runs", "0"], "min runs"),
         (["latency", "measure", str(spec), "--repeat", "0"], "--repeat"),
+        (["latency", "measure", str(spec), "--device", "tpu"], "--device"),
+        (["latency", "measure", str(spec), "--device", "cuda", "--clock", "cpu"], "--clock"),
+        (["latency", "measure", str(spec), "--clock", "cuda"], "--device cuda"),
+        (["latency", "measure", str(spec), "--device", "cuda", "--backend", "onnxruntime"],
+         "onnxruntime runs on the CPU"),
         (["latency", "measure", str(spec), "--table", str(_bad_table(tmp_path, torch_table))],
          "lut.json: $.entries"),
         (["latency", "table", "-o", str(tmp_path / "t.json"), "--threads", "0"], "--threads"),

@@ -54,10 +54,10 @@ def _resolution(resolution: str | None) -> tuple[int, int] | tuple[None, None]:
     return parse_resolution(resolution) if resolution else (None, None)
 
 
-def _backend(backend: str | None) -> str:
+def _backend(backend: str | None, device: str = "cpu") -> str:
     from archtools.deploy.runtime import check_backend, default_backend
 
-    return check_backend(backend or default_backend())
+    return check_backend(backend or (default_backend() if device == "cpu" else "torch"))
 
 
 @app.command("export")
@@ -138,7 +138,9 @@ def _progress(enabled: bool) -> tuple[object, object]:
 @latency_app.command("measure")
 def measure(
     spec: Path = typer.Argument(..., help=SPEC_HELP, show_default=False),
-    backend: str | None = typer.Option(None, "--backend", "-b", help=BACKEND_HELP),
+    backend: str | None = typer.Option(
+        None, "--backend", "-b", help=BACKEND_HELP + " With --device cuda: torch."
+    ),
     threads: int = THREADS_OPTION,
     batch_size: int = typer.Option(1, "--batch-size", help="Batch (default 1)."),
     resolution: str | None = typer.Option(
@@ -153,7 +155,15 @@ def measure(
     table: Path | None = typer.Option(
         None, "--table", help="Latency table (lut.json): print its prediction beside."
     ),
-    clock: str = CLOCK_OPTION,
+    clock: str | None = typer.Option(
+        None, "--clock", help="wall (elapsed), cpu (the calling thread's CPU time: leaves out "
+        "preemption on a loaded machine; the computation itself with --threads 1) or cuda (CUDA "
+        "events around each run, waited for). Default: wall on the CPU, cuda on a GPU.",
+    ),
+    device: str = typer.Option(
+        "cpu", "--device", help="cpu, or cuda (cuda:N) for the torch backends: each run timed "
+        "by CUDA events and waited for (batch latency, runs never overlap).",
+    ),
     repeat: int = typer.Option(
         1, "--repeat", help="Measure the network this many times back to back (each under the "
         "whole protocol) and say how often one measurement is within +-10 % of the one before: "
@@ -170,9 +180,10 @@ def measure(
     h, w = _resolution(resolution)
     lut = None if table is None else LatencyTable.load(str(table))
     m = measure_spec(
-        sp, _backend(backend), threads=threads, batch=batch_size, height=h, width=w,
+        sp, _backend(backend, device), threads=threads, batch=batch_size, height=h, width=w,
         weights=weights, warmup=warmup, min_runs=min_runs, max_runs=runs,
-        max_seconds=max_seconds, breakdown=parts, table=lut, clock=clock, repeat=repeat,
+        max_seconds=max_seconds, breakdown=parts, table=lut, repeat=repeat, device=device,
+        clock=clock or ("wall" if device == "cpu" else "cuda"),
     )  # fmt: skip
     t = m.timing
     summary = [

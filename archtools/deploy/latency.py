@@ -35,10 +35,12 @@ from torch import Tensor, nn
 
 from archtools.deploy.parts import network_parts, overhead_part
 from archtools.deploy.runtime import (
-    CLOCKS,
+    DEVICE_CLOCK,
+    TIMING_CLOCKS,
     TIMING_EXPORTER,
     Timing,
     check_backend,
+    check_device,
     make_runner,
     time_runs,
     torch_threads,
@@ -67,15 +69,15 @@ class Protocol:
                 f"timing needs 1 <= min runs <= max runs and warm-up >= 0 (got min "
                 f"{self.min_runs}, max {self.max_runs}, warm-up {self.warmup})"
             )
-        if self.clock not in CLOCKS:
-            raise unknown_name("clock", self.clock, tuple(CLOCKS), where="--clock")
+        if self.clock not in TIMING_CLOCKS:
+            raise unknown_name("clock", self.clock, TIMING_CLOCKS, where="--clock")
         if not self.max_seconds > 0:
             raise ArchtoolsError(f"time limit must be positive, got {self.max_seconds} s")
 
-    def time(self, fn: Any) -> Timing:
-        """Time ``fn`` under this protocol."""
+    def time(self, fn: Any, event: Any = None) -> Timing:
+        """Time ``fn`` under this protocol (``event``: the ``cuda`` clock's event maker)."""
         return time_runs(
-            fn, self.warmup, self.min_runs, self.max_runs, self.max_seconds, self.clock
+            fn, self.warmup, self.min_runs, self.max_runs, self.max_seconds, self.clock, event
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -257,11 +259,16 @@ def measure_spec(
     clock: str = "wall",
     seed: int = 0,
     repeat: int = 1,
+    device: str = "cpu",
+    event: Any = None,
 ) -> Measurement:
     """Measure a spec's network end to end (and per part, and against a table).
 
     ``repeat`` > 1 measures the end-to-end network that many times back to back, each under the
-    whole protocol (:func:`repeatability` of ``Measurement.repeats``).
+    whole protocol (:func:`repeatability` of ``Measurement.repeats``). ``device="cuda"`` runs
+    the torch backends on the GPU; its clock is ``cuda`` (CUDA events, each run waited for) or
+    ``wall``, never ``cpu``; ``event`` replaces the CUDA event maker (the tests' CPU
+    stand-in). The machine line then names the GPU.
 
     Raises:
         ArchtoolsError: bad options, a missing backend, or a table of another resolution.
@@ -276,27 +283,41 @@ def measure_spec(
     if table is not None:
         table.check_resolution(h, w, spec.keypoints)
     proto = Protocol(warmup, min_runs, max_runs, max_seconds, clock)
+    on_gpu = device != "cpu"
+    if clock == "cpu" and on_gpu:
+        raise ArchtoolsError(
+            "the cpu clock times the calling thread, not the GPU: use --clock cuda or wall",
+            where="--clock",
+        )
+    if clock == DEVICE_CLOCK and not on_gpu and event is None:
+        raise ArchtoolsError("the cuda clock needs --device cuda", where="--clock")
+    check_device(device, backend)
     if table is not None and table.clock != clock:
         raise ArchtoolsError(
             f"latency table was timed with the {table.clock} clock, not {clock} (--clock)",
             table.source,
         )
     here = machine_info(backend, threads)
+    if on_gpu:
+        here = {**here, "device": device, "gpu": torch.cuda.get_device_name(device)}
     net, _ = load_network(spec, weights, seed=seed)
     x = torch.randn(batch, 3, h, w, generator=torch.Generator().manual_seed(seed))
+    if on_gpu:
+        net, x = net.to(device), x.to(device)
     cost = arch_cost(spec.to_arch(), h, w, spec.keypoints)
     with torch_threads(threads):
-        run_net = make_runner(net, (x,), backend, threads, exporter)
-        repeats = [proto.time(run_net) for _ in range(repeat)]
+        run_net = make_runner(net, (x,), backend, threads, exporter, device)
+        repeats = [proto.time(run_net, event) for _ in range(repeat)]
         timing = repeats[0]
         parts: dict[str, Timing] = {}
         overhead = None
         if breakdown:
             ov = overhead_part()
-            overhead = proto.time(make_runner(ov.module, ov.inputs, backend, threads, exporter))
+            ov_run = make_runner(ov.module, ov.inputs, backend, threads, exporter, device)
+            overhead = proto.time(ov_run, event)
             for p in network_parts(net, x):
-                run = make_runner(p.module, p.inputs, backend, threads, exporter)
-                parts[p.name] = proto.time(run)
+                run = make_runner(p.module, p.inputs, backend, threads, exporter, device)
+                parts[p.name] = proto.time(run, event)
     m = Measurement(
         spec.name, spec.compact_id(), h, w, batch, backend, threads,
         cost.total_flops / 1e9, here, timing, proto, parts, overhead,

@@ -7,6 +7,14 @@ threads, graph optimisations on), ``torch`` (eager, ``inference_mode``) and ``to
 timed runs until a count or a time limit (whichever first, at least ``min_runs``), reported as
 median / p90 / mean / std.
 
+On a CUDA device (``device="cuda"``, the torch backends) every run is bracketed by two CUDA
+events and waits for the second (batch-1 latency, not throughput: one run never overlaps the
+next), and the ``cuda`` clock reports the events' elapsed time, the GPU's own account of the
+run; ``wall`` is still the host's elapsed time of the same synchronised runs. The CPU has no
+timing events (torch: "cpu backend doesn't support events"), so ``time_runs`` takes the event
+maker as an argument (:func:`cuda_event`) and the tests drive the same loop with a CPU
+stand-in that records ``perf_counter_ns``.
+
 Example:
     >>> t = time_runs(lambda: sum(range(100)), warmup=1, min_runs=5, max_runs=20, max_seconds=0.1)
     >>> 5 <= t.count <= 20 and t.median_ms >= 0
@@ -34,6 +42,9 @@ from archtools.errors import ArchtoolsError, unknown_name
 from archtools.flops.latency_table import Entry
 
 BACKENDS: tuple[str, ...] = ("onnxruntime", "torch", "torch-compile")
+DEVICES: tuple[str, ...] = ("cpu", "cuda")
+"""Where the torch backends run (``onnxruntime`` runs on the CPU: the registry's build has only
+its ``CPUExecutionProvider``)."""
 EXPORTERS: tuple[str, ...] = ("auto", "dynamo", "torchscript")
 DEFAULT_OPSET = 18
 TIMING_EXPORTER = "torchscript"
@@ -57,6 +68,30 @@ def check_backend(name: str) -> str:
             where="--backend",
         )
     return name
+
+
+def check_device(device: str, backend: str) -> str:
+    """Validate a device (``cpu``, ``cuda`` or ``cuda:N``) for a backend.
+
+    Raises:
+        ArchtoolsError: an unknown device, CUDA where there is none, or ONNX Runtime on CUDA.
+    """
+    kind = device.split(":", 1)[0]
+    if kind not in DEVICES or (kind == "cpu" and device != "cpu"):
+        raise unknown_name("device", device, DEVICES, where="--device")
+    if kind == "cuda":
+        if backend == "onnxruntime":
+            raise ArchtoolsError(
+                "onnxruntime runs on the CPU here (its CPU build); time CUDA with --backend "
+                "torch or torch-compile", where="--device",
+            )  # fmt: skip
+        if not torch.cuda.is_available():
+            built = f"CUDA {torch.version.cuda}" if torch.version.cuda else "the CPU"
+            raise ArchtoolsError(
+                f"CUDA is not available (torch {torch.__version__}, built for {built}); use "
+                "--device cpu", where="--device",
+            )  # fmt: skip
+    return device
 
 
 def default_backend() -> str:
@@ -190,19 +225,25 @@ def make_runner(
     backend: str,
     threads: int = 1,
     exporter: str = TIMING_EXPORTER,
+    device: str = "cpu",
 ) -> Callable[[], Any]:
     """A zero-argument callable that runs ``module`` on ``inputs`` once on ``backend``.
 
     The torch backends run under :func:`torch_threads` only while called; the caller sets the
     threads around the timing (see :func:`time_runs`' use in :mod:`archtools.deploy.latency`).
+    ``device``: where the torch backends run (module and inputs are moved there).
     """
     check_backend(backend)
+    check_device(device, backend)
     module.eval()
     if backend == "onnxruntime":
         model, _, _ = onnx_bytes(module, inputs, exporter=exporter)
         sess = ort_session(model, threads)
         feed = {i.name: x.numpy() for i, x in zip(sess.get_inputs(), inputs, strict=True)}
         return lambda: sess.run(None, feed)
+    if device != "cpu":
+        module = module.to(device)
+        inputs = tuple(x.to(device) for x in inputs)
     fn: Callable[..., Any] = module
     if backend == "torch-compile":
         fn = torch.compile(module, dynamic=False)
@@ -222,7 +263,7 @@ class Timing:
         count: timed runs (warm-up not counted).
         median_ms, p90_ms, mean_ms, std_ms, min_ms: their statistics, on ``clock``.
         seconds: wall time of the timed runs.
-        clock: ``wall`` or ``cpu`` (:data:`CLOCKS`).
+        clock: ``wall``, ``cpu`` (:data:`CLOCKS`) or ``cuda`` (CUDA events, :func:`time_runs`).
         wall_median_ms, cpu_median_ms: the median on both clocks (each run is timed on both).
     """
 
@@ -252,6 +293,18 @@ leaves out the time the thread was preempted (on a loaded machine). With one int
 both backends compute on the calling thread, so ``cpu`` is their compute time."""
 
 
+DEVICE_CLOCK = "cuda"
+"""The clock of CUDA events: each run's GPU time between an event recorded before it and one
+after, waited for."""
+TIMING_CLOCKS: tuple[str, ...] = (*CLOCKS, DEVICE_CLOCK)
+
+
+def cuda_event() -> Any:
+    """A timing CUDA event (``torch.cuda.Event(enable_timing=True)``): the event maker of the
+    ``cuda`` clock."""
+    return torch.cuda.Event(enable_timing=True)
+
+
 def time_runs(
     fn: Callable[[], Any],
     warmup: int = 3,
@@ -259,33 +312,55 @@ def time_runs(
     max_runs: int = 200,
     max_seconds: float = 2.0,
     clock: str = "wall",
+    event: Callable[[], Any] | None = None,
 ) -> Timing:
     """Time ``fn``: ``warmup`` runs, then until ``max_runs`` or ``max_seconds`` (>= min_runs).
 
-    The limit is on elapsed time whatever ``clock`` each run is timed with.
+    The limit is on elapsed time whatever ``clock`` each run is timed with. With the ``cuda``
+    clock, ``event()`` makes the events (default :func:`cuda_event`; anything with
+    ``record()``, ``synchronize()`` and ``elapsed_time(end)`` in ms): each warm-up and timed
+    run ends by waiting for an event recorded after it, and a timed run's figure is
+    ``start.elapsed_time(end)``.
     """
-    if clock not in CLOCKS:
-        raise unknown_name("clock", clock, tuple(CLOCKS), where="--clock")
+    if clock not in TIMING_CLOCKS:
+        raise unknown_name("clock", clock, TIMING_CLOCKS, where="--clock")
     if min_runs < 1 or max_runs < min_runs or warmup < 0 or max_seconds <= 0:
         raise ArchtoolsError(
             f"timing needs 1 <= min_runs <= max_runs, warmup >= 0, a positive time limit "
             f"(got min {min_runs}, max {max_runs}, warmup {warmup}, {max_seconds} s)"
         )
+    on_device = clock == DEVICE_CLOCK
+    make = (event or cuda_event) if on_device else None
     for _ in range(warmup):
         fn()
+        if make is not None:
+            done = make()
+            done.record()
+            done.synchronize()
     walls: list[int] = []
     cpus: list[int] = []
+    devs: list[float] = []
     wall, cpu = CLOCKS["wall"], CLOCKS["cpu"]
     start = time.perf_counter_ns()
     limit = start + int(max_seconds * 1e9)
     while len(walls) < max_runs and (len(walls) < min_runs or time.perf_counter_ns() < limit):
-        w0, c0 = wall(), cpu()
-        fn()
-        c1, w1 = cpu(), wall()
+        if make is None:
+            w0, c0 = wall(), cpu()
+            fn()
+            c1, w1 = cpu(), wall()
+        else:
+            e0, e1 = make(), make()
+            w0, c0 = wall(), cpu()
+            e0.record()
+            fn()
+            e1.record()
+            e1.synchronize()
+            c1, w1 = cpu(), wall()
+            devs.append(float(e0.elapsed_time(e1)))
         walls.append(w1 - w0)
         cpus.append(c1 - c0)
     both = {k: np.asarray(v, dtype=np.float64) / 1e6 for k, v in (("wall", walls), ("cpu", cpus))}
-    a = both[clock]
+    a = np.asarray(devs, dtype=np.float64) if on_device else both[clock]
     return Timing(
         len(a), float(np.median(a)), float(np.percentile(a, 90)), float(a.mean()),
         float(a.std(ddof=1)) if len(a) > 1 else 0.0, float(a.min()),

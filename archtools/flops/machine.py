@@ -35,7 +35,9 @@ BACKEND_PACKAGES: dict[str, str] = {
 }
 """The package whose version identifies each latency backend."""
 
-_COMPARED: tuple[str, ...] = ("cpu", "features", "backend", "runtime_version", "threads")
+_COMPARED: tuple[str, ...] = (
+    "cpu", "features", "backend", "runtime_version", "threads", "gpu",
+)  # fmt: skip
 
 
 def _version(package: str) -> str | None:
@@ -83,13 +85,13 @@ def machine_info(backend: str, threads: int) -> dict[str, Any]:
 
 
 def machine_line(info: dict[str, Any]) -> str:
-    """One line: ``CPU (features) | N CPUs | backend version | threads T``."""
+    """One line: ``CPU (features) | N CPUs | backend version | threads T`` (``| GPU`` on one)."""
     feats = ", ".join(f.upper() for f in info.get("features", [])) or "no AVX2"
     has512 = "avx512f" in info.get("features", [])
     return (
         f"{info.get('cpu')} ({feats}{'' if has512 else '; no AVX-512'}) | "
         f"{info.get('cpus')} CPUs | {info.get('backend')} {info.get('runtime_version')} | "
-        f"threads {info.get('threads')}"
+        f"threads {info.get('threads')}{' | ' + str(info['gpu']) if info.get('gpu') else ''}"
     )
 
 
