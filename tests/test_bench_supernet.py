@@ -68,3 +68,12 @@ def test_a_crashed_child_is_named_with_its_signal(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setattr(sb, "_child_cmd", lambda a: (cmd, dict(os.environ)))
     with pytest.raises(RuntimeError, match="bench child pruned failed: killed by SIGSEGV"):
         sb._run_paced([{"kind": "pruned", "warmup": 0, "steps": 1}])
+
+
+def test_a_failed_search_bench_child_is_named_by_its_impl() -> None:
+    """The search and GPU benches' children have an ``impl``, no ``kind``: still named."""
+    fail = "import sys; sys.stderr.write('no such config key'); sys.exit(3)"
+    cmd = [sys.executable, "-c", fail]
+    with pytest.raises(RuntimeError, match="bench child fused failed: no such config key"):
+        sb._run_paced([{"impl": "fused", "warmup": 0, "steps": 1}],
+                      lambda a: (cmd, dict(os.environ)))  # fmt: skip

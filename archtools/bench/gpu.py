@@ -1,6 +1,7 @@
 """The GPU check: the paper's search size on one CUDA device, resume after a kill, DDP.
 
-``archtools bench gpu`` (about 5-8 minutes on one H100):
+``archtools bench gpu`` (about 5-8 minutes on one H100 without part 4, which was added since
+and has not run on a GPU: its 20 networks are built on the host, about a second each here):
 
 1. **Steps**: the whole search step (:meth:`archtools.search.trainer.Search.train_step`,
    weights + architecture step) at 512 x 512, batch 8 and 16, under bf16 and fp16 autocast,
@@ -16,6 +17,13 @@
    ``scalars.csv``.
 3. **DDP**: with two GPUs or more, the same search for 10 steps under
    ``torchrun --nproc_per_node 2``.
+4. **Latency on CUDA** (:func:`latency_rows`): 20 architectures at 512 x 512 drawn as
+   ``archtools latency correlate`` draws them (half uniform, a quarter under each of the paper's
+   two budgets, :func:`archtools.deploy.correlate.sample_archs`), each measured end to end at
+   batch 1 by ``archtools latency measure --backend torch --device cuda`` (CUDA events,
+   each run waited for), and the Spearman and Kendall correlation of every FLOPs dialect and
+   of params with that latency. No latency table is built on the GPU (the tables time parts
+   on ONNX Runtime's CPU build).
 
 Without a CUDA device it does nothing (the CLI says so in one line and exits 0). The dry mode
 (``dry_run=True``, on the CPU) runs every part at a tiny size: 32 x 32, batch 2, bf16 only
@@ -45,7 +53,8 @@ from archtools.io import atomic_write_text
 
 @dataclass(frozen=True)
 class GpuBenchSize:
-    """What the check runs: sizes, batches, AMP modes, search length, kill step."""
+    """What the check runs: sizes, batches, AMP modes, search length, kill step; the latency
+    part's architectures and timed runs each."""
 
     size: int
     batches: tuple[int, ...]
@@ -57,11 +66,14 @@ class GpuBenchSize:
     search_batch: int
     ddp_steps: int
     extra: dict[str, Any] = field(default_factory=dict)
+    latency_n: int = 20
+    latency_runs: int = 30
 
 
 FULL = GpuBenchSize(512, (8, 16), ("bf16", "fp16"), 40, 20, 3, 2, 8, 10)
 DRY_CANDIDATES = ["k3_e1_g3", "skip"]
-DRY = GpuBenchSize(32, (2,), ("bf16",), 2, 1, 1, 0, 2, 2, {"candidates": DRY_CANDIDATES})
+DRY = GpuBenchSize(32, (2,), ("bf16",), 2, 1, 1, 0, 2, 2, {"candidates": DRY_CANDIDATES},
+                   latency_n=4, latency_runs=2)  # fmt: skip
 KILL_GRACE_S = 120.0
 
 
@@ -110,6 +122,47 @@ def step_rows(sz: GpuBenchSize, device: str) -> list[dict[str, Any]]:
                 row["estimate_bytes"] = _estimate(sz.size, batch, amp, impl, sz.extra)
                 rows.append(row)
     return rows
+
+
+def latency_rows(sz: GpuBenchSize, device: str, event: Any = None) -> dict[str, Any]:
+    """Part 4: sampled architectures measured end to end on ``device``, and how each FLOPs
+    dialect and params rank them (Spearman, Kendall).
+
+    On CUDA each run is timed by CUDA events (the ``cuda`` clock); on the CPU (the dry run) by
+    the wall clock, unless ``event`` (a stand-in event maker) is given.
+    """
+    import numpy as np
+
+    from archtools.deploy.correlate import kendall, sample_archs, spearman
+    from archtools.deploy.latency import measure_spec
+    from archtools.flops import arch_cost
+    from archtools.flops.conventions import CONVENTIONS
+    from archtools.flops.tables import DEFAULT_KEYPOINTS
+    from archtools.spec import ArchSpec
+
+    n, runs = sz.latency_n, sz.latency_runs
+    clock = "cuda" if device != "cpu" or event is not None else "wall"
+    k = DEFAULT_KEYPOINTS
+    rows = []
+    for kind, a in sample_archs(n, sz.size, sz.size, k, seed=0):
+        spec = ArchSpec.from_arch(a, height=sz.size, width=sz.size, keypoints=k)
+        m = measure_spec(spec, "torch", device=device, clock=clock, event=event,
+                         warmup=min(3, runs), min_runs=runs, max_runs=runs,
+                         max_seconds=10.0)  # fmt: skip
+        row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
+                               "measured_ms": m.timing.median_ms, "p90_ms": m.timing.p90_ms,
+                               "wall_ms": m.timing.wall_median_ms}  # fmt: skip
+        for c in CONVENTIONS:
+            row[f"flops.{c}"] = arch_cost(a, sz.size, sz.size, k, c).total_flops
+        row["params"] = arch_cost(a, sz.size, sz.size, k).total_params
+        rows.append(row)
+    y = np.array([r["measured_ms"] for r in rows])
+    stats = []
+    for name in [f"flops.{c}" for c in CONVENTIONS] + ["params"]:
+        x = np.array([float(r[name]) for r in rows])
+        stats.append({"predictor": name, "spearman": spearman(x, y), "kendall": kendall(x, y)})
+    return {"n": len(rows), "clock": clock, "runs": runs, "size": sz.size, "rows": rows,
+            "stats": stats, "machine_line": m.machine_line}  # fmt: skip
 
 
 def _search_cmd(out: Path, sz: GpuBenchSize, device: str, amp: str) -> list[str]:
@@ -219,6 +272,7 @@ def run_gpu_bench(dry_run: bool = False) -> dict[str, Any]:
     res["steps"] = step_rows(sz, device)
     res["resume"] = kill_and_resume(sz, device, sz.amps[0])
     res["ddp"] = ddp_run(sz, sz.amps[0]) if device == "cuda" else {"skipped": "CPU dry run"}
+    res["latency"] = latency_rows(sz, device)
     res["wall_s"] = time.perf_counter() - t
     return res
 
@@ -280,5 +334,22 @@ def write_gpu_report(res: dict[str, Any], path: str | Path, notes: str = "") -> 
     else:
         lines.append(f"2 processes, {d['steps']} steps: exit {d['rc']}, {d['wall_s']:.1f} s, "
                      f"steps logged {d['logged_steps']}.")  # fmt: skip
+    lat = res.get("latency")
+    if lat is not None:
+        ms = sorted(r["measured_ms"] for r in lat["rows"])
+        lines += [
+            "",
+            "## Latency: FLOPs and params against measured milliseconds",
+            "",
+            f"{lat['n']} architectures at {lat['size']}x{lat['size']} (half uniform, a quarter "
+            f"under each of the paper's budgets), torch eager, batch 1, {lat['runs']} runs each "
+            f"on the {lat['clock']} clock (median); {lat['machine_line']}; measured "
+            f"{ms[0]:.3f}-{ms[-1]:.3f} ms.",
+            "",
+            "| predictor | Spearman | Kendall |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {r['predictor']} | {r['spearman']:.3f} | {r['kendall']:.3f} |"
+                  for r in lat["stats"]]  # fmt: skip
     lines.append("")
     atomic_write_text(path, "\n".join(lines))

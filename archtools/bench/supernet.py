@@ -379,7 +379,8 @@ def _run_paced(
                 code = 0
             if code < 0 and not tail:  # killed by a signal (a crash in native code)
                 tail = f"killed by {signal.Signals(-code).name}"
-            return RuntimeError(f"bench child {args[i]['kind']} failed: {tail}")
+            what = args[i].get("kind", args[i].get("impl", i))
+            return RuntimeError(f"bench child {what} failed: {tail}")
 
         def ready(i: int) -> None:
             if '"ready"' not in cast(Any, procs[i].stdout).readline():
