@@ -45,7 +45,8 @@ def test_dry_run_every_part(tmp_path: Path) -> None:
     assert rr["logged_at_kill"] >= gpu.DRY.kill_at and rr["resume_rc"] == 0
     assert rr["logged_steps"] == list(range(1, gpu.DRY.steps + 1)) and rr["every_step_once"]
     text = out.read_text()
-    assert "dry run on the CPU" in text and "every step logged exactly once: **True**" in text
+    assert "dry run on the CPU" in text and gpu.DRY_NOTE in text
+    assert "every step logged exactly once: **True**" in text
     assert res["latency"]["n"] == gpu.DRY.latency_n and "## Latency" in text
 
 

@@ -75,6 +75,17 @@ DRY_CANDIDATES = ["k3_e1_g3", "skip"]
 DRY = GpuBenchSize(32, (2,), ("bf16",), 2, 1, 1, 0, 2, 2, {"candidates": DRY_CANDIDATES},
                    latency_n=4, latency_runs=2)  # fmt: skip
 KILL_GRACE_S = 120.0
+DRY_NOTE = (
+    "**Nothing in this report was measured on a GPU.** It is the CPU dry mode's output, "
+    "`archtools bench gpu --dry-run`: every part at a tiny size (32x32, batch 2, bf16 autocast, "
+    "a space of two candidates per layer, a 2-step search sent SIGTERM at step 1 and resumed, "
+    "4 networks' latency on the wall clock). On a CUDA machine `archtools bench gpu` runs the "
+    "full check (512x512, batch 8 and 16, bf16 and fp16, naive and fused; a 40-step search "
+    "killed at step 20 and resumed; 2-process DDP with two GPUs; 20 networks' latency by CUDA "
+    "events) and rewrites this file; without CUDA and without `--dry-run` it prints one line "
+    "and exits 0."
+)
+"""What a dry run's report says first."""
 
 
 def default_impl() -> str:
@@ -296,6 +307,8 @@ def write_gpu_report(res: dict[str, Any], path: str | Path, notes: str = "") -> 
         f"{res['wall_s']:.0f} s in all.",
         "",
     ]
+    if res["dry_run"]:
+        lines += [DRY_NOTE, ""]
     if notes:
         lines += [notes, ""]
     lines += [

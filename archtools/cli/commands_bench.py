@@ -189,7 +189,8 @@ def bench_gpu(
     ),
     fmt: Format = FORMAT_OPTION,
 ) -> None:
-    """GPU check at 512x512 (5-8 min, one H100): steps, memory vs estimate, kill+resume, DDP."""
+    """GPU check at 512x512 (5-8 min, one H100): steps, memory vs estimate, kill+resume, DDP,
+    20 networks' latency by CUDA events against the FLOPs dialects."""
     from archtools.bench.gpu import run_gpu_bench, write_gpu_report
 
     res = run_gpu_bench(dry_run=dry_run)
