@@ -39,7 +39,7 @@ def test_dry_run_every_part(tmp_path: Path) -> None:
     assert impls == {"naive", "fused"} and res["default_choice"]["impl"] in impls
     for r in res["steps"]:
         assert r["error"] is None and r["step_s"] > 0 and len(r["steps_s"]) == 1
-        assert (r["estimate_bytes"] is None) == (r["impl"] != "naive")
+        assert r["estimate_bytes"] > 0
     rr = res["resume"]
     # killed once step 1 was logged, resumed, and every step is in the trace once
     assert rr["logged_at_kill"] >= gpu.DRY.kill_at and rr["resume_rc"] == 0

@@ -81,6 +81,15 @@ def test_fused_estimate_within_10_percent_of_the_graphs_count(size: int, activat
         "saved_activation_bytes"]  # fmt: skip
 
 
+def test_candidates_alone_restrict_the_counted_space() -> None:
+    """``allowed`` without ``fusions`` (as ``bench gpu`` passes it) counts that space, not the
+    whole one: equal to the same candidates with all four fusions named."""
+    space = SearchSpace.restricted(["k3_e1_g3", "skip"], None)
+    alone = fused_saved_bytes(32, 32, (2,), allowed=space.allowed)[2]
+    named = fused_saved_bytes(32, 32, (2,), allowed=space.allowed, fusions=(0, 1, 2, 3))[2]
+    assert alone == named
+
+
 def test_checkpointed_modes_are_stated_not_counted() -> None:
     est = fused_memory(32, 32, 2, activations="all")
     assert est["modelled"] is False and "torch.utils.checkpoint" in est["why"]

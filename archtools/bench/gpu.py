@@ -9,8 +9,9 @@ and has not run on a GPU: its 20 networks are built on the host, about a second 
    the report says which, :func:`archtools.nn.backend.choose_impl`), each configuration in a
    fresh interpreter alone on the device (:func:`archtools.bench.search._step_child`): median
    step time and ``torch.cuda.max_memory_allocated``, beside the ``archtools memory``
-   estimate (:func:`archtools.flops.memplan.plan_memory`; the naive implementation is the one
-   modelled). A configuration that runs out of memory is reported as such.
+   estimate (:func:`archtools.flops.memplan.plan_memory` for naive,
+   :func:`archtools.search.memory.fused_memory` for fused). A configuration that runs out
+   of memory is reported as such.
 2. **Kill and resume**: ``archtools search`` as a subprocess, a 40-step polarized search at
    512 x 512, sent SIGTERM once its trace holds step 20 (SIGKILL if it has not ended 120 s
    later), then ``archtools search --resume``; every step must appear exactly once in
@@ -102,17 +103,23 @@ def default_choice(device: str) -> dict[str, Any]:
     return choose_impl(device, requested=default_impl()).as_dict()
 
 
-def _estimate(size: int, batch: int, amp: str, impl: str, extra: dict[str, Any]) -> int | None:
-    """The analytic estimate (bytes) of the step's memory; None where it is not modelled."""
+def _estimate(size: int, batch: int, amp: str, impl: str, extra: dict[str, Any],
+              device: str = "cpu") -> int | None:  # fmt: skip
+    """The estimate (bytes) of the step's memory, as ``archtools memory`` gives it: the naive
+    implementation's analytic plan; the fused one's state plus its kept tensors counted on
+    ``device`` at two small batches (:func:`archtools.search.memory.fused_memory`, the
+    default ``activations: lean``)."""
     from archtools.flops.memplan import plan_memory
+    from archtools.search.memory import fused_memory
     from archtools.space.arch import mask_from_names
     from archtools.space.macro import NUM_LAYERS
 
-    if impl != "naive":
-        return None
     allowed = None
     if "candidates" in extra:
         allowed = [mask_from_names(list(extra["candidates"]))] * NUM_LAYERS
+    if impl == "fused":
+        return int(fused_memory(size, size, batch, allowed=allowed, amp=amp,
+                                device=device)["total_bytes"])  # fmt: skip
     return plan_memory(size, size, batch, amp=amp, allowed=allowed).total_bytes
 
 
@@ -130,7 +137,7 @@ def step_rows(sz: GpuBenchSize, device: str) -> list[dict[str, Any]]:
                         "warmup": sz.warmup, "threads": os.cpu_count() or 1, "device": device,
                         "batch": batch, "extra": sz.extra}  # fmt: skip
                 (row,) = _run_paced([args], _step_child_cmd)
-                row["estimate_bytes"] = _estimate(sz.size, batch, amp, impl, sz.extra)
+                row["estimate_bytes"] = _estimate(sz.size, batch, amp, impl, sz.extra, device)
                 rows.append(row)
     return rows
 
@@ -327,8 +334,9 @@ def write_gpu_report(res: dict[str, Any], path: str | Path, notes: str = "") -> 
     rr = res["resume"]
     lines += [
         "",
-        "Estimates: `archtools memory` (parameters, gradients, AdamW, saved activations of the "
-        "naive implementation, no recomputation); the fused implementation is not modelled.",
+        "Estimates: `archtools memory` (parameters, gradients, AdamW; the naive "
+        "implementation's saved activations modelled, no recomputation; the fused one's kept "
+        "tensors counted on the device at two small batches and extended linearly).",
         "",
         "## Kill and resume",
         "",

@@ -123,7 +123,8 @@ def fused_saved_bytes(
     from archtools.space import SearchSpace
 
     dev = torch.device(device)
-    space = SearchSpace(tuple(allowed), tuple(fusions)) if allowed and fusions else None
+    given = {k: tuple(v) for k, v in (("allowed", allowed), ("fusions", fusions)) if v}
+    space = SearchSpace(**given) if given else None  # what is not given: the whole space's
     choice = choose_impl(dev, torch.float32, "fused", activations)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
     out_bytes: dict[int, int] = {}
