@@ -11,7 +11,8 @@ import torch
 from warm import CLI, Completed, run_code
 
 from archtools.bench import gpu
-from archtools.bench.supernet import cpu_info
+from archtools.deploy.correlate import spearman
+from archtools.flops.conventions import CONVENTIONS
 
 
 def _bench_gpu(*args: str) -> Completed:
@@ -47,33 +48,17 @@ def test_dry_run_every_part(tmp_path: Path) -> None:
     text = out.read_text()
     assert "dry run on the CPU" in text and gpu.DRY_NOTE in text
     assert "every step logged exactly once: **True**" in text
-    assert res["latency"]["n"] == gpu.DRY.latency_n and "## Latency" in text
-
-
-def test_latency_part_ranks_every_dialect_on_measured_ms(tmp_path: Path) -> None:
-    from archtools.deploy.correlate import spearman
-    from archtools.flops.conventions import CONVENTIONS
-
-    lat = gpu.latency_rows(gpu.DRY, "cpu")
+    # part 4: the sampled networks measured, every dialect and params ranked against them
+    lat = res["latency"]
     assert lat["n"] == gpu.DRY.latency_n and lat["clock"] == "wall"
     assert {r["kind"] for r in lat["rows"]} == {"uniform", "budget"}
     assert all(r["measured_ms"] > 0 for r in lat["rows"])
-    names = [s["predictor"] for s in lat["stats"]]
-    assert names == [f"flops.{c}" for c in CONVENTIONS] + ["params"]
+    assert [s["predictor"] for s in lat["stats"]] == [f"flops.{c}" for c in CONVENTIONS] + [
+        "params"
+    ]
     fv = next(s for s in lat["stats"] if s["predictor"] == "flops.fvcore")
     ms = np.array([r["measured_ms"] for r in lat["rows"]])
     assert fv["spearman"] == spearman(np.array([r["flops.fvcore"] for r in lat["rows"]]), ms)
-    out = tmp_path / "bench-gpu.md"
-    res = {"dry_run": True, "device_name": "CPU (dry run)", "device_bytes": None, "torch": "x",
-           "cpu": cpu_info(), "default_impl": "auto",
-           "default_choice": {"impl": "naive", "reason": "r"},
-           "wall_s": 1.0, "size": 32, "steps": [], "ddp": {"skipped": "CPU dry run"},
-           "resume": {"steps": 2, "signal": "SIGTERM", "kill_at": 1, "logged_at_kill": 1,
-                      "first_rc": 0, "first_s": 1.0, "resume_rc": 0, "resume_s": 1.0,
-                      "every_step_once": True, "logged_steps": [1, 2]},
-           "latency": lat}  # fmt: skip
-    gpu.write_gpu_report(res, out)
-    text = out.read_text()
     assert "## Latency: FLOPs and params against measured milliseconds" in text
     assert f"| flops.fvcore | {fv['spearman']:.3f} |" in text
 

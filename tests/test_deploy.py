@@ -281,6 +281,11 @@ def test_cuda_clock_times_each_run_by_its_events_and_waits_for_it() -> None:
     assert calls[:2] == [0, 1] and calls[2:] == [4, 6, 8]  # a run's two events exist before it
     assert t.clock == "cuda" and t.count == 3
     assert (t.min_ms, t.median_ms) == (103.0, 105.0) and t.wall_median_ms < 100.0
+    # on the wall clock the events still end every run (a GPU's runs are waited for)
+    CpuEvent.made = CpuEvent.waits = 0
+    w = time_runs(lambda: None, warmup=1, min_runs=2, max_runs=2, max_seconds=10.0,
+                  clock="wall", event=CpuEvent)  # fmt: skip
+    assert CpuEvent.waits == 3 and w.clock == "wall" and w.median_ms < 100.0
 
 
 def test_measure_on_cuda_is_refused_without_one_and_runs_on_the_stand_in() -> None:

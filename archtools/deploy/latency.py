@@ -41,6 +41,7 @@ from archtools.deploy.runtime import (
     Timing,
     check_backend,
     check_device,
+    cuda_event,
     make_runner,
     time_runs,
     torch_threads,
@@ -292,6 +293,8 @@ def measure_spec(
     if clock == DEVICE_CLOCK and not on_gpu and event is None:
         raise ArchtoolsError("the cuda clock needs --device cuda", where="--clock")
     check_device(device, backend)
+    if on_gpu and event is None:
+        event = cuda_event  # every run waited for, on either clock
     if table is not None and table.clock != clock:
         raise ArchtoolsError(
             f"latency table was timed with the {table.clock} clock, not {clock} (--clock)",

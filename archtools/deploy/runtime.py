@@ -13,7 +13,7 @@ next), and the ``cuda`` clock reports the events' elapsed time, the GPU's own ac
 run; ``wall`` is still the host's elapsed time of the same synchronised runs. The CPU has no
 timing events (torch: "cpu backend doesn't support events"), so ``time_runs`` takes the event
 maker as an argument (:func:`cuda_event`) and the tests drive the same loop with a CPU
-stand-in that records ``perf_counter_ns``.
+stand-in.
 
 Example:
     >>> t = time_runs(lambda: sum(range(100)), warmup=1, min_runs=5, max_runs=20, max_seconds=0.1)
@@ -317,10 +317,11 @@ def time_runs(
     """Time ``fn``: ``warmup`` runs, then until ``max_runs`` or ``max_seconds`` (>= min_runs).
 
     The limit is on elapsed time whatever ``clock`` each run is timed with. With the ``cuda``
-    clock, ``event()`` makes the events (default :func:`cuda_event`; anything with
-    ``record()``, ``synchronize()`` and ``elapsed_time(end)`` in ms): each warm-up and timed
-    run ends by waiting for an event recorded after it, and a timed run's figure is
-    ``start.elapsed_time(end)``.
+    clock, or whenever ``event`` is given, ``event()`` makes the events (default
+    :func:`cuda_event`; anything with ``record()``, ``synchronize()`` and
+    ``elapsed_time(end)`` in ms): each warm-up and timed run ends by waiting for an event
+    recorded after it (so ``wall`` on a GPU is the host's time of finished runs, not of their
+    launch), and on the ``cuda`` clock a timed run's figure is ``start.elapsed_time(end)``.
     """
     if clock not in TIMING_CLOCKS:
         raise unknown_name("clock", clock, TIMING_CLOCKS, where="--clock")
@@ -330,7 +331,7 @@ def time_runs(
             f"(got min {min_runs}, max {max_runs}, warmup {warmup}, {max_seconds} s)"
         )
     on_device = clock == DEVICE_CLOCK
-    make = (event or cuda_event) if on_device else None
+    make = (event or cuda_event) if on_device or event is not None else None
     for _ in range(warmup):
         fn()
         if make is not None:
