@@ -9,9 +9,10 @@ measurement. Everything carries the machine line.
 
 ``repeat`` measures the end-to-end network that many times back to back, each time under the
 whole protocol: :func:`repeatability` then says how often one such measurement is within +-10 %
-of the one just before. That share is the most any latency predictor can be shown to reach
-against a single measurement on this machine now (a machine whose speed drifts from one second
-to the next caps it below the share a table's goal asks for; see ``reports/latency-cpu.md``).
+of the one just before, and of their median. The second share is the most any latency
+predictor can be shown to reach against single measurements on this machine now (a machine
+whose speed drifts from one second to the next caps it below the share a table's goal asks
+for; README, "How far a machine lets a prediction be judged").
 
 Example:
     >>> from archtools.space import Arch
@@ -76,7 +77,8 @@ class Protocol:
             raise ArchtoolsError(f"time limit must be positive, got {self.max_seconds} s")
 
     def time(self, fn: Any, event: Any = None) -> Timing:
-        """Time ``fn`` under this protocol (``event``: the ``cuda`` clock's event maker)."""
+        """Time ``fn`` under this protocol (``event``: the maker of the events that end each
+        run on a GPU, :func:`~archtools.deploy.runtime.time_runs`)."""
         return time_runs(
             fn, self.warmup, self.min_runs, self.max_runs, self.max_seconds, self.clock, event
         )
