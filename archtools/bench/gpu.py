@@ -142,45 +142,37 @@ def step_rows(sz: GpuBenchSize, device: str) -> list[dict[str, Any]]:
     return rows
 
 
-def latency_rows(sz: GpuBenchSize, device: str, event: Any = None) -> dict[str, Any]:
+def latency_rows(sz: GpuBenchSize, device: str) -> dict[str, Any]:
     """Part 4: sampled architectures measured end to end on ``device``, and how each FLOPs
-    dialect and params rank them (Spearman, Kendall).
+    dialect and params rank them (:func:`archtools.deploy.correlate.rank_stats`).
 
     On CUDA each run is timed by CUDA events (the ``cuda`` clock); on the CPU (the dry run) by
-    the wall clock, unless ``event`` (a stand-in event maker) is given.
+    the wall clock.
     """
-    import numpy as np
-
-    from archtools.deploy.correlate import kendall, sample_archs, spearman
+    from archtools.deploy.correlate import (
+        COST_PREDICTORS,
+        cost_columns,
+        rank_stats,
+        sample_archs,
+    )
     from archtools.deploy.latency import measure_spec
-    from archtools.flops import arch_cost
-    from archtools.flops.conventions import CONVENTIONS
     from archtools.flops.tables import DEFAULT_KEYPOINTS
     from archtools.spec import ArchSpec
 
-    n, runs = sz.latency_n, sz.latency_runs
-    clock = "cuda" if device != "cpu" or event is not None else "wall"
-    k = DEFAULT_KEYPOINTS
-    rows = []
-    for kind, a in sample_archs(n, sz.size, sz.size, k, seed=0):
+    runs, k = sz.latency_runs, DEFAULT_KEYPOINTS
+    clock = "wall" if device == "cpu" else "cuda"
+    rows, line = [], ""
+    for kind, a in sample_archs(sz.latency_n, sz.size, sz.size, k, seed=0):
         spec = ArchSpec.from_arch(a, height=sz.size, width=sz.size, keypoints=k)
-        m = measure_spec(spec, "torch", device=device, clock=clock, event=event,
-                         warmup=min(3, runs), min_runs=runs, max_runs=runs,
-                         max_seconds=10.0)  # fmt: skip
-        row: dict[str, Any] = {"kind": kind, "compact_id": a.compact_id(),
-                               "measured_ms": m.timing.median_ms, "p90_ms": m.timing.p90_ms,
-                               "wall_ms": m.timing.wall_median_ms}  # fmt: skip
-        for c in CONVENTIONS:
-            row[f"flops.{c}"] = arch_cost(a, sz.size, sz.size, k, c).total_flops
-        row["params"] = arch_cost(a, sz.size, sz.size, k).total_params
-        rows.append(row)
-    y = np.array([r["measured_ms"] for r in rows])
-    stats = []
-    for name in [f"flops.{c}" for c in CONVENTIONS] + ["params"]:
-        x = np.array([float(r[name]) for r in rows])
-        stats.append({"predictor": name, "spearman": spearman(x, y), "kendall": kendall(x, y)})
+        m = measure_spec(spec, "torch", device=device, clock=clock, warmup=min(3, runs),
+                         min_runs=runs, max_runs=runs, max_seconds=10.0)  # fmt: skip
+        rows.append({"kind": kind, "compact_id": a.compact_id(),
+                     "measured_ms": m.timing.median_ms, "p90_ms": m.timing.p90_ms,
+                     "wall_ms": m.timing.wall_median_ms,
+                     **cost_columns(a, sz.size, sz.size, k)})  # fmt: skip
+        line = m.machine_line
     return {"n": len(rows), "clock": clock, "runs": runs, "size": sz.size, "rows": rows,
-            "stats": stats, "machine_line": m.machine_line}  # fmt: skip
+            "stats": rank_stats(rows, COST_PREDICTORS), "machine_line": line}  # fmt: skip
 
 
 def _search_cmd(out: Path, sz: GpuBenchSize, device: str, amp: str) -> list[str]:

@@ -194,10 +194,9 @@ def measure(
                     f"{t.p90_ms:.3f}, mean {t.mean_ms:.3f}, std {t.std_ms:.3f} "
                     f"({t.count} runs, {t.seconds:.1f} s)"),
     ]  # fmt: skip
+    data = m.as_dict()
     if m.repeats:
-        from archtools.deploy.latency import repeatability
-
-        r = repeatability([x.median_ms for x in m.repeats])
+        r = data["repeatability"]
         summary.append(("repeated", f"{len(m.repeats)} times back to back: medians "
                         f"{', '.join(f'{x.median_ms:.3f}' for x in m.repeats)} ms"))
         summary.append(("repeatability", f"{r['within']} of {r['consecutive']} within +-10 % of "
@@ -211,7 +210,7 @@ def measure(
         summary.append(("table predicts", f"{m.predicted['total']:.3f} ms "
                                           f"({100 * m.prediction_error():+.1f}%)"))  # fmt: skip
     tables = [Table(m.columns(), m.rows())] if (m.parts or m.predicted) else []
-    emit(Output(data=m.as_dict(), tables=tables, summary=summary), fmt)
+    emit(Output(data=data, tables=tables, summary=summary), fmt)
 
 
 @latency_app.command("table")

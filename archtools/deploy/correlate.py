@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import os
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -91,6 +91,40 @@ def kendall(x: np.ndarray, y: np.ndarray) -> float:
     return num / den if den else float("nan")
 
 
+COST_PREDICTORS: tuple[str, ...] = (*(f"flops.{c}" for c in CONVENTIONS), "params")
+"""The predictors that need no measurement (:func:`cost_columns`)."""
+
+
+def cost_columns(a: Arch, height: int, width: int, keypoints: int) -> dict[str, int]:
+    """``a``'s count in every FLOPs dialect and its params: the :data:`COST_PREDICTORS`.
+
+    Example:
+        >>> cols = cost_columns(Arch((1 << 18,) * 16, 0), 32, 32, 9)
+        >>> list(cols) == list(COST_PREDICTORS) and cols["params"] > 0
+        True
+    """
+    out = {f"flops.{c}": arch_cost(a, height, width, keypoints, c).total_flops
+           for c in CONVENTIONS}  # fmt: skip
+    out["params"] = arch_cost(a, height, width, keypoints).total_params
+    return out
+
+
+def rank_stats(rows: list[dict[str, Any]], predictors: Iterable[str]) -> list[dict[str, Any]]:
+    """Per predictor column of ``rows``: Spearman and Kendall against ``measured_ms``, over all
+    rows and (``spearman_<kind>``) over each ``kind`` with more than two rows."""
+    y = np.array([r["measured_ms"] for r in rows])
+    out = []
+    for p in predictors:
+        x = np.array([r[p] for r in rows], dtype=float)
+        d = {"predictor": p, "spearman": spearman(x, y), "kendall": kendall(x, y)}
+        for kind in ("uniform", "budget"):
+            m = np.array([r["kind"] == kind for r in rows])
+            if m.sum() > 2:
+                d[f"spearman_{kind}"] = spearman(x[m], y[m])
+        out.append(d)
+    return out
+
+
 @dataclass
 class Correlation:
     """Sampled architectures, their predictors and measured latency."""
@@ -108,21 +142,11 @@ class Correlation:
 
     def predictors(self) -> list[str]:
         """Predictor columns: every FLOPs dialect, params, the table's prediction."""
-        return [*(f"flops.{c}" for c in CONVENTIONS), "params", "table_ms"]
+        return [*COST_PREDICTORS, "table_ms"]
 
     def stats(self) -> list[dict[str, Any]]:
         """Per predictor: Spearman and Kendall against measured ms, over all and per kind."""
-        y = np.array([r["measured_ms"] for r in self.rows])
-        out = []
-        for p in self.predictors():
-            x = np.array([r[p] for r in self.rows], dtype=float)
-            d = {"predictor": p, "spearman": spearman(x, y), "kendall": kendall(x, y)}
-            for kind in ("uniform", "budget"):
-                m = np.array([r["kind"] == kind for r in self.rows])
-                if m.sum() > 2:
-                    d[f"spearman_{kind}"] = spearman(x[m], y[m])
-            out.append(d)
-        return out
+        return rank_stats(self.rows, self.predictors())
 
     def errors(self) -> np.ndarray:
         """(table - measured) / measured per architecture."""
@@ -345,9 +369,7 @@ def correlate(
                                "wall_ms": med(t.wall_median_ms for t in ts),
                                "cpu_ms": med(t.cpu_median_ms for t in ts),
                                "pass_ms": [t.median_ms for t in ts]}  # fmt: skip
-        for c in CONVENTIONS:
-            row[f"flops.{c}"] = arch_cost(a, height, width, keypoints, c).total_flops
-        row["params"] = arch_cost(a, height, width, keypoints).total_params
+        row.update(cost_columns(a, height, width, keypoints))
         row["table_ms"] = table.predict_ms(a)
         if len(res.checks) == passes + 1:  # the drift around each of its passes, averaged
             row["drift"] = statistics.fmean((res.checks[p] + res.checks[p + 1]) / 2
