@@ -49,13 +49,18 @@ def _blocks(section: str, *langs: str) -> list[tuple[str, str]]:
 
 
 def _fresh_checkout(tmp: Path, shipped: list[str]) -> Path:
-    """A directory holding only the repository's files the README names (no ``runs/``)."""
+    """A directory holding only the repository's files the README names (no ``runs/``), as a
+    fresh clone has them: in a git checkout the committed version (``make demo`` rewrites
+    ``reports/demo-search/`` in the working tree, with another architecture on another CPU),
+    elsewhere (an unpacked archive) the file as it is."""
     for rel in shipped:
-        if (ROOT / ".git").exists():  # a file a fresh clone has: tracked by git
-            subprocess.run(["git", "ls-files", "--error-unmatch", rel], cwd=ROOT, check=True,
-                           capture_output=True)  # fmt: skip
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(ROOT / rel, tmp / rel)
+        if (ROOT / ".git").exists():  # a file a fresh clone has: tracked by git, as committed
+            shown = subprocess.run(["git", "show", f"HEAD:{rel}"], cwd=ROOT, check=True,
+                                   capture_output=True)  # fmt: skip
+            (tmp / rel).write_bytes(shown.stdout)
+        else:
+            shutil.copy(ROOT / rel, tmp / rel)
     assert not (tmp / "runs").exists()
     return tmp
 
